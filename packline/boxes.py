@@ -1,0 +1,153 @@
+"""Boxes on the box belt: infeed at a fixed pitch of travel, FIFO checkout.
+
+Box number n enters at the box infeed when the belt's cumulative travel reaches
+n x pitch, and sits in ring slot n mod B. Its position is a function of the travel
+(:func:`packline.belts.box_x`). Boxes leave at box checkout in order, whatever
+their fill: 12 products is a full box, 0 a lost empty box, 1..11 a lost partly
+filled box.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+from packline.belts import box_x
+from packline.config import EnvParams
+
+FAR = 2**30
+
+
+@struct.dataclass
+class Boxes:
+    """The box ring."""
+
+    index: jnp.ndarray  # int32 [B] box number in each slot
+    active: jnp.ndarray  # bool [B] slot holds a box in the machine
+    warm: jnp.ndarray  # bool [B] entered during the warm-up
+    placed: jnp.ndarray  # int32 [B, 2] products placed per layer (0 bottom, 1 top)
+    reserved: jnp.ndarray  # int32 [B, 2] slots reserved by plans per layer
+    bottom_last: jnp.ndarray  # int32 [B] latest planned/made bottom place tick
+    next_index: jnp.ndarray  # int32 [] number of the next box to enter
+    tail: jnp.ndarray  # int32 [] number of the oldest box in the machine
+
+
+def init(capacity: int) -> Boxes:
+    z = jnp.zeros((capacity,), jnp.int32)
+    return Boxes(
+        index=jnp.full((capacity,), -1, jnp.int32),
+        active=jnp.zeros((capacity,), bool),
+        warm=jnp.zeros((capacity,), bool),
+        placed=jnp.zeros((capacity, 2), jnp.int32),
+        reserved=jnp.zeros((capacity, 2), jnp.int32),
+        bottom_last=z,
+        next_index=jnp.int32(0),
+        tail=jnp.int32(0),
+    )
+
+
+def layer_col(arr: jnp.ndarray, layer) -> jnp.ndarray:
+    """Column ``layer`` (traced 0/1) of a [..., 2] array."""
+    return jnp.where(layer == 0, arr[..., 0], arr[..., 1])
+
+
+def checkout_and_infeed(boxes: Boxes, travel, tick, params: EnvParams):
+    """Let the oldest box out if it passed checkout; take in a new box if due.
+
+    Args:
+        boxes: the ring.
+        travel: float32 [] belt travel at this tick.
+        tick: int32 [] current tick.
+        params: machine parameters.
+
+    Returns:
+        (boxes, out, overflow): out is int32 [3, 2] boxes leaving (full, empty,
+        partial) x tag (0: t >= 0, 1: warm-up); overflow is bool [] (a box entered a
+        slot still in use).
+    """
+    cap = boxes.active.shape[0]
+    idx = jnp.arange(cap)
+    tail_slot = idx == jnp.mod(boxes.tail, cap)
+    tail_on = jnp.any(tail_slot & boxes.active)
+    leaves = tail_on & (box_x(boxes.tail, travel, params) > params.box_checkout_x)
+    fill = jnp.sum(jnp.where(tail_slot[:, None], boxes.placed, 0))
+    warm = jnp.any(tail_slot & boxes.warm)
+    full = fill >= 2 * params.slots_per_layer
+    kind = jnp.stack([full, fill == 0, (fill > 0) & ~full]) & leaves
+    out = jnp.stack([kind & ~warm, kind & warm], axis=1).astype(jnp.int32)
+    active = boxes.active & ~(tail_slot & leaves)
+    enters = travel >= boxes.next_index.astype(jnp.float32) * params.box_pitch
+    new_slot = (idx == jnp.mod(boxes.next_index, cap)) & enters
+    overflow = jnp.any(new_slot & active)
+    boxes = boxes.replace(
+        index=jnp.where(new_slot, boxes.next_index, boxes.index),
+        active=active | new_slot,
+        warm=jnp.where(new_slot, tick < 0, boxes.warm),
+        placed=jnp.where(new_slot[:, None], 0, boxes.placed),
+        reserved=jnp.where(new_slot[:, None], 0, boxes.reserved),
+        bottom_last=jnp.where(new_slot, -FAR, boxes.bottom_last),
+        next_index=boxes.next_index + enters.astype(jnp.int32),
+        tail=boxes.tail + leaves.astype(jnp.int32),
+    )
+    return boxes, out, overflow
+
+
+def candidates(boxes: Boxes, travel, pattern, layer, lo, hi, instant, params: EnvParams):
+    """The box a robot would place into at ``instant``, by the scheduler's rule.
+
+    The most downstream box of the robot's pattern with a free slot in its layer
+    that lies in its place window; for a top layer, that box's bottom must be placed
+    or reserved with earlier place instants (else no box: the robot does not start a
+    newer box's layer while an older one in reach is open).
+
+    Args:
+        boxes: the ring.
+        travel: float32 [N] belt travel at each candidate instant.
+        pattern, layer: int32 [N] robot's box parity and layer.
+        lo, hi: float32 [N] robot's place window.
+        instant: int32 [N] place instants.
+        params: machine parameters.
+
+    Returns:
+        (ok, onehot): bool [N] a box was found; bool [N, B] the chosen slot.
+    """
+    x = box_x(boxes.index[None, :], travel[:, None], params)
+    free = layer_col(boxes.placed + boxes.reserved, layer[:, None]) < params.slots_per_layer
+    cand = boxes.active[None, :] & (jnp.mod(boxes.index, 2)[None, :] == pattern[:, None]) & free
+    cand = cand & (x >= lo[:, None]) & (x <= hi[:, None])
+    first = jnp.min(jnp.where(cand, boxes.index[None, :], FAR), axis=1)
+    onehot = cand & (boxes.index[None, :] == first[:, None])
+    bottom_done = (boxes.placed[:, 0] + boxes.reserved[:, 0]) >= params.slots_per_layer
+    top_ok = bottom_done[None, :] & (boxes.bottom_last[None, :] < instant[:, None])
+    ok_top = jnp.any(onehot & top_ok, axis=1)
+    ok = jnp.any(onehot, axis=1) & ((layer == 0) | ok_top)
+    return ok, onehot
+
+
+def reserve(boxes: Boxes, onehot, layer, instant) -> Boxes:
+    """Reserve one slot of ``layer`` in the box ``onehot`` (bool [B]) for ``instant``."""
+    add = onehot[:, None] & (jnp.arange(2)[None, :] == layer)
+    bottom = onehot & (layer == 0)
+    return boxes.replace(
+        reserved=boxes.reserved + add.astype(jnp.int32),
+        bottom_last=jnp.where(bottom, jnp.maximum(boxes.bottom_last, instant), boxes.bottom_last),
+    )
+
+
+def release(boxes: Boxes, onehot, layer) -> Boxes:
+    """Undo one reservation of ``layer`` in box ``onehot`` (bool [B])."""
+    sub = onehot[:, None] & (jnp.arange(2)[None, :] == layer)
+    return boxes.replace(reserved=boxes.reserved - sub.astype(jnp.int32))
+
+
+def place(boxes: Boxes, onehot, layer) -> Boxes:
+    """A reserved slot of ``layer`` in box ``onehot`` is filled."""
+    move = (onehot[:, None] & (jnp.arange(2)[None, :] == layer)).astype(jnp.int32)
+    return boxes.replace(reserved=boxes.reserved - move, placed=boxes.placed + move)
+
+
+def count(boxes: Boxes) -> jnp.ndarray:
+    """Boxes in the machine by tag, int32 [2]."""
+    return jnp.stack(
+        [jnp.sum(boxes.active & ~boxes.warm), jnp.sum(boxes.active & boxes.warm)]
+    ).astype(jnp.int32)

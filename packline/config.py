@@ -1,0 +1,293 @@
+"""Static configuration (shapes) and array-valued machine parameters.
+
+Two tiers, as in Jumanji/gymnax:
+
+* :class:`EnvConfig` holds Python numbers that fix array shapes and loop lengths
+  (capacities, buffer lengths, the tick and the control period). Changing one
+  recompiles.
+* :class:`EnvParams` holds every machine number of ``shared/design/machine.md`` as
+  arrays, so that a sweep can ``vmap`` over them. It carries its ``EnvConfig`` as a
+  static (non-pytree) field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+from flax import struct
+
+N_ROBOTS = 4
+N_LANES = 2
+N_FEATURES = 10  # 7 features + 3 presence flags
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Shape-fixing configuration (hashable, static under jit).
+
+    Attributes:
+        dt: simulation tick in seconds (loop lengths depend on it).
+        control_s: control step dk in seconds; must be a whole number of ticks.
+        warmup_s: warm-up before t = 0, whole control steps.
+        product_capacity: slots for unassigned products on the product belt.
+        queue_capacity: future bookings each robot can hold.
+        box_capacity: box slots on the box belt (ring, FIFO).
+        max_delay_steps: largest (gamma + delta) / dk the command ring supports.
+        history: control steps of observation history.
+        plan_attempts: planning attempts per tick (new and retried products).
+        replan_candidates: candidate instants tried by one re-plan (spread over hold).
+        inflow_window_s: window of the inflow measurement, whole control steps.
+        trace_capacity: padded length of a replayed trace per lane.
+        scenario_events: randomised dips and stoppages per lane per episode.
+    """
+
+    dt: float = 0.05
+    control_s: float = 1.0
+    warmup_s: float = 60.0
+    product_capacity: int = 96
+    queue_capacity: int = 16
+    box_capacity: int = 16
+    max_delay_steps: int = 12
+    history: int = 30
+    plan_attempts: int = 3
+    replan_candidates: int = 8
+    inflow_window_s: float = 10.0
+    trace_capacity: int = 1
+    scenario_events: int = 8
+
+    def __post_init__(self):
+        if self.dt <= 0 or self.control_s <= 0:
+            raise ValueError(f"dt and control_s must be positive, got {self.dt}, {self.control_s}")
+        for name in ("control_s", "warmup_s", "inflow_window_s"):
+            ratio = getattr(self, name) / (self.dt if name == "control_s" else self.control_s)
+            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+                unit = "dt" if name == "control_s" else "control_s"
+                raise ValueError(f"{name}={getattr(self, name)} must be a whole multiple of {unit}")
+
+    @property
+    def ticks_per_step(self) -> int:
+        """Ticks in one control step."""
+        return round(self.control_s / self.dt)
+
+    @property
+    def warmup_steps(self) -> int:
+        return round(self.warmup_s / self.control_s)
+
+    @property
+    def inflow_steps(self) -> int:
+        return round(self.inflow_window_s / self.control_s)
+
+    @property
+    def segments(self) -> int:
+        """Control segments covered by the committed-travel table."""
+        return self.max_delay_steps + 4
+
+
+@struct.dataclass
+class ScenarioParams:
+    """Where the inflow comes from: a replayed trace or in-graph randomisation.
+
+    Attributes:
+        use_trace: bool [] replay ``trace_ticks`` instead of randomising.
+        trace_ticks: int32 [2, C] detection ticks per lane (t = 0 at tick 0), padded
+            with a large sentinel.
+        trace_len: int32 [2] valid entries per lane.
+        warm_rate: float32 [2] products/s of the warm-up when replaying (mean over
+            the trace's first minute); ignored when randomising.
+        rate_lo, rate_hi: float32 [] per-lane base rate range, products/min.
+        cv_lo, cv_hi: float32 [] interarrival spread range (shifted exponential mix).
+        drift_amp, osc_amp, step_amp: float32 [] maximum relative amplitudes.
+        dip_depth: float32 [] maximum relative dip depth.
+        stop_max_s: float32 [] longest one-lane stoppage, s.
+        event_prob: float32 [] probability that each event slot is active.
+        steady: bool [] steady inflow only (interarrival jitter ``cv_lo``), no events.
+    """
+
+    use_trace: jnp.ndarray
+    trace_ticks: jnp.ndarray
+    trace_len: jnp.ndarray
+    warm_rate: jnp.ndarray
+    rate_lo: jnp.ndarray
+    rate_hi: jnp.ndarray
+    cv_lo: jnp.ndarray
+    cv_hi: jnp.ndarray
+    drift_amp: jnp.ndarray
+    osc_amp: jnp.ndarray
+    step_amp: jnp.ndarray
+    dip_depth: jnp.ndarray
+    stop_max_s: jnp.ndarray
+    event_prob: jnp.ndarray
+    steady: jnp.ndarray
+
+
+@struct.dataclass
+class EnvParams:
+    """Array-valued machine parameters (all float32 [] unless noted).
+
+    Layout is one axis in metres; both belts run towards +x.
+    """
+
+    cfg: EnvConfig = struct.field(pytree_node=False)
+    scenario: ScenarioParams = None
+    v_product: jnp.ndarray = None  # product belt speed, m/s
+    product_headway_s: jnp.ndarray = None  # min time between products of one lane
+    robot_x: jnp.ndarray = None  # float32 [4] robot centres
+    robot_pattern: jnp.ndarray = None  # int32 [4] box parity served (0: even boxes)
+    robot_layer: jnp.ndarray = None  # int32 [4] 0 bottom, 1 top
+    pick_half: jnp.ndarray = None  # half length of a pick window, m
+    place_half: jnp.ndarray = None  # half length of a place window, m
+    plan_x: jnp.ndarray = None  # planning point
+    product_checkout_x: jnp.ndarray = None
+    box_infeed_x: jnp.ndarray = None
+    box_checkout_x: jnp.ndarray = None
+    box_pitch: jnp.ndarray = None  # m of box-belt travel between boxes
+    slots_per_layer: jnp.ndarray = None  # int32
+    cycle_s: jnp.ndarray = None  # robot cycle
+    pick_at_s: jnp.ndarray = None  # pick instant into the cycle
+    cycle_cv: jnp.ndarray = None  # jitter coefficient of variation (0: off)
+    cycle_min_s: jnp.ndarray = None
+    hold_s: jnp.ndarray = None  # longest hold of a product waiting for a slot
+    v_min: jnp.ndarray = None
+    v_max: jnp.ndarray = None
+    a_drive: jnp.ndarray = None  # drive's physical acceleration limit, m/s^2
+    a_max: jnp.ndarray = None  # smooth-control requirement, m/s^2
+    gamma_s: jnp.ndarray = None  # control delay
+    delta_s: jnp.ndarray = None  # planned delay
+    obs_matching: jnp.ndarray = None  # bool: observe k + gamma + delta
+    nominal_rate: jnp.ndarray = None  # products/min per lane of the nominal speed
+    warm_speed: jnp.ndarray = None  # m/s during warm-up; < 0: matched to warm inflow
+    inflow_hi: jnp.ndarray = None  # products/min mapped to +1
+    mu_prod: jnp.ndarray = None
+    mu_box: jnp.ndarray = None
+    mu_partial: jnp.ndarray = None
+    zeta: jnp.ndarray = None
+    episode_s: jnp.ndarray = None  # episode length (truncation)
+
+    @property
+    def v_nominal(self) -> jnp.ndarray:
+        """Box belt speed matched to the nominal inflow, m/s."""
+        return matched_speed(2.0 * self.nominal_rate / 60.0, self)
+
+    @property
+    def box_capacity_products(self) -> jnp.ndarray:
+        return 2 * self.slots_per_layer
+
+
+def matched_speed(products_per_s, params: EnvParams):
+    """Box belt speed that supplies one slot per product, m/s."""
+    return products_per_s / (2.0 * params.slots_per_layer) * params.box_pitch
+
+
+def default_scenario(cfg: EnvConfig) -> ScenarioParams:
+    """Randomised inflow of the reference line (no trace)."""
+    f = jnp.float32
+    return ScenarioParams(
+        use_trace=jnp.bool_(False),
+        trace_ticks=jnp.full((2, cfg.trace_capacity), 2**30, jnp.int32),
+        trace_len=jnp.zeros((2,), jnp.int32),
+        warm_rate=jnp.full((2,), 127.5 / 60.0, f),
+        rate_lo=f(120.0),
+        rate_hi=f(135.0),
+        cv_lo=f(0.15),
+        cv_hi=f(0.35),
+        drift_amp=f(0.04),
+        osc_amp=f(0.07),
+        step_amp=f(0.06),
+        dip_depth=f(0.35),
+        stop_max_s=f(8.0),
+        event_prob=f(0.5),
+        steady=jnp.bool_(False),
+    )
+
+
+_FLOAT_FIELDS = dict(
+    v_product=0.5,
+    product_headway_s=0.34,
+    pick_half=0.40,
+    place_half=0.60,
+    plan_x=2.1,
+    product_checkout_x=6.5,
+    box_infeed_x=1.5,
+    box_checkout_x=6.7,
+    box_pitch=0.40,
+    cycle_s=0.65,
+    pick_at_s=0.30,
+    cycle_cv=0.0,
+    cycle_min_s=0.5,
+    hold_s=2.0,
+    v_min=0.0,
+    v_max=0.30,
+    a_drive=0.5,
+    a_max=0.05,
+    gamma_s=1.0,
+    delta_s=8.0,
+    nominal_rate=127.5,
+    warm_speed=-1.0,
+    inflow_hi=200.0,
+    mu_prod=1.0,
+    mu_box=10.0,
+    mu_partial=10.0,
+    zeta=2.0,
+    episode_s=1800.0,
+)
+
+
+def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = None, **overrides):
+    """Build the reference machine's parameters, with overrides.
+
+    Args:
+        cfg: static configuration; ``EnvConfig()`` by default. Static fields may also
+            be given as overrides (``dt=0.025``, ``history=30``).
+        scenario: inflow source; randomised by default.
+        **overrides: any field of :class:`EnvParams` (floats, arrays) or EnvConfig.
+
+    Returns:
+        EnvParams.
+
+    Raises:
+        ValueError: for an unknown field or values the machine cannot run with.
+    """
+    cfg = cfg or EnvConfig()
+    cfg_fields = {f.name for f in dataclasses.fields(EnvConfig)}
+    cfg_over = {k: overrides.pop(k) for k in list(overrides) if k in cfg_fields}
+    if cfg_over:
+        cfg = dataclasses.replace(cfg, **cfg_over)
+    values = {k: jnp.float32(v) for k, v in _FLOAT_FIELDS.items()}
+    values.update(
+        robot_x=jnp.array([2.5, 3.7, 4.9, 6.1], jnp.float32),
+        robot_pattern=jnp.array([0, 1, 0, 1], jnp.int32),
+        robot_layer=jnp.array([0, 0, 1, 1], jnp.int32),
+        slots_per_layer=jnp.int32(6),
+        obs_matching=jnp.bool_(True),
+    )
+    for k, v in overrides.items():
+        if k not in values:
+            raise ValueError(f"unknown machine parameter {k!r}")
+        values[k] = jnp.asarray(v, dtype=values[k].dtype)
+    params = EnvParams(cfg=cfg, scenario=scenario or default_scenario(cfg), **values)
+    validate(params)
+    return params
+
+
+def validate(params: EnvParams) -> None:
+    """Refuse parameters the fixed shapes or the tick cannot represent (host side)."""
+    cfg = params.cfg
+    d = (float(params.gamma_s) + float(params.delta_s)) / cfg.control_s
+    if abs(d - round(d)) > 1e-6 or d < 0:
+        raise ValueError(
+            f"gamma + delta = {float(params.gamma_s) + float(params.delta_s)} s must be a "
+            f"non-negative whole number of control steps ({cfg.control_s} s)"
+        )
+    if round(d) > cfg.max_delay_steps:
+        raise ValueError(f"gamma + delta = {d} steps exceeds max_delay_steps={cfg.max_delay_steps}")
+    if float(params.v_max) * cfg.dt >= float(params.box_pitch):
+        raise ValueError("v_max * dt must be below the box pitch (one box per tick at most)")
+    if float(params.product_headway_s) <= cfg.dt:
+        raise ValueError("the product headway must exceed one tick (one product per lane a tick)")
+    span = (float(params.box_checkout_x) - float(params.box_infeed_x)) / float(params.box_pitch)
+    if math.ceil(span) + 2 > cfg.box_capacity:
+        raise ValueError(f"box_capacity={cfg.box_capacity} too small for {span:.1f} box pitches")
+    if not float(params.v_min) <= float(params.v_max):
+        raise ValueError("v_min must not exceed v_max")

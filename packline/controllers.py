@@ -1,0 +1,80 @@
+"""Controllers industry compares against: constant speed and the rule-based baseline.
+
+Both are pure functions ``(state, params) -> action`` in [-1, 1], usable inside jit.
+The rule-based baseline is part of the machine's own control system: run it with
+the planned delay at 0 (its commands execute after the control delay only).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+from packline.belts import box_x
+from packline.config import EnvParams, matched_speed
+from packline.env import EnvState, action_of_speed
+
+
+@struct.dataclass
+class BaselineParams:
+    """Rule-based controller settings (fixed for judged runs)."""
+
+    safety_margin: jnp.ndarray = 1.75  # x missing products x cycle time
+    slow_fraction: jnp.ndarray = 0.30  # speed while a box is critical, x nominal
+    count_reserved: jnp.ndarray = True  # reserved slots not yet picked count as missing
+
+
+def constant(speed):
+    """A controller that always commands ``speed`` m/s."""
+
+    def act(state: EnvState, params: EnvParams):
+        return action_of_speed(jnp.float32(speed), params)
+
+    return act
+
+
+def feed_forward_speed(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """Boxes needed per second for the inflow of the last window, times the pitch."""
+    rate = jnp.sum(state.buckets) / params.cfg.inflow_window_s
+    return matched_speed(rate, params)
+
+
+def critical(state: EnvState, params: EnvParams, bp: BaselineParams) -> jnp.ndarray:
+    """Boxes whose open layer cannot be finished before they leave its robot's window.
+
+    Returns:
+        bool [B].
+    """
+    b, rb = state.boxes, state.robots
+    holding = rb.hand & ~rb.pending
+    in_hand = (holding[:, None] & (rb.hand_box[:, None] == b.index[None, :]))[:, :, None] & (
+        params.robot_layer[:, None, None] == jnp.arange(2)[None, None, :]
+    )
+    in_hand = jnp.sum(in_hand, axis=0).astype(jnp.int32)
+    done = b.placed + jnp.where(bp.count_reserved, in_hand, b.reserved)
+    bottom_open = done[:, 0] < params.slots_per_layer
+    layer = jnp.where(bottom_open, 0, 1)
+    missing = params.slots_per_layer - jnp.where(bottom_open, done[:, 0], done[:, 1])
+    pattern = jnp.mod(b.index, 2)
+    robot = (params.robot_pattern[None, :] == pattern[:, None]) & (
+        params.robot_layer[None, :] == layer[:, None]
+    )
+    hi = jnp.sum(jnp.where(robot, params.robot_x + params.place_half, 0.0), axis=1)
+    x = box_x(b.index, state.travel, params)
+    time_left = (hi - x) / jnp.maximum(state.v, 1e-3)
+    need = missing.astype(jnp.float32) * params.cycle_s * bp.safety_margin
+    return b.active & (missing > 0) & (x <= hi) & (need > time_left)
+
+
+def baseline(bp: BaselineParams | None = None):
+    """The rule-based controller: feed-forward, and a sharp slow-down for critical boxes."""
+    bp = bp or BaselineParams()
+
+    def act(state: EnvState, params: EnvParams):
+        slow = bp.slow_fraction * params.v_nominal
+        speed = jnp.where(
+            jnp.any(critical(state, params, bp)), slow, feed_forward_speed(state, params)
+        )
+        return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+
+    return act

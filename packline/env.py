@@ -1,0 +1,240 @@
+"""The packaging line as a gymnax-style environment: ``reset`` and ``step``.
+
+One ``step`` is one control step dk (20 ticks by default): the command chosen now
+enters the delay ring for k + (gamma + delta) / dk, the committed travel table is
+rebuilt, and the ticks run. Everything is a pure function of (state, action,
+params), jit- and vmap-compatible; jit only at the entry points that call it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from packline import belts, delays
+from packline import boxes as bx
+from packline import metrics as mt
+from packline import observation as ob
+from packline import products as pr
+from packline import robots as rbt
+from packline import scenarios as sc
+from packline.config import N_FEATURES, EnvParams, make_params, matched_speed
+from packline.reward import reward as penalty
+from packline.scheduler import plan
+from packline.timing import Ticks, ticks
+
+__all__ = ["EnvState", "make_params", "reset", "step", "observe", "obs_dim", "speed_of_action"]
+
+
+@struct.dataclass
+class EnvState:
+    """The whole line at a control instant."""
+
+    key: jax.Array  # PRNG key of the episode (scenario draws)
+    step: jnp.ndarray  # int32 [] control step k; t = k dk (negative in the warm-up)
+    travel: jnp.ndarray  # float32 [] box belt travel at instant k, m
+    v: jnp.ndarray  # float32 [] executed box belt speed at k
+    v_prev: jnp.ndarray  # float32 [] executed speed at k - 1
+    commands: jnp.ndarray  # float32 [L] command ring by execution step
+    products: pr.ProductPool
+    robots: rbt.Robots
+    boxes: bx.Boxes
+    inflow: sc.InflowState
+    buckets: jnp.ndarray  # int32 [W, 2] detections per lane in each of the last W steps
+    history: jnp.ndarray  # float32 [H, 10] observation frames, oldest first
+    counters: mt.Counters
+
+
+def obs_dim(params: EnvParams) -> int:
+    """Length of the flat observation."""
+    return params.cfg.history * N_FEATURES
+
+
+def observe(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """Flat observation float32 [history * 10], oldest frame first."""
+    return state.history.reshape(-1)
+
+
+def speed_of_action(action, params: EnvParams) -> jnp.ndarray:
+    """Map an action in [-1, 1] linearly to [v_min, v_max]."""
+    return params.v_min + (action + 1.0) * 0.5 * (params.v_max - params.v_min)
+
+
+def action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
+    """Inverse of :func:`speed_of_action`."""
+    return 2.0 * (speed - params.v_min) / jnp.maximum(params.v_max - params.v_min, 1e-9) - 1.0
+
+
+def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
+    """One simulation tick (``i`` ticks after the control instant)."""
+    pool, rb, boxes, inflow, c, arrived = carry
+    tick = step_tick + i
+    travel = table[i]
+    warm = jnp.arange(2) == (tick < 0).astype(jnp.int32)
+    boxes, out, box_over = bx.checkout_and_infeed(boxes, travel, tick, params)
+    entered = (boxes.next_index > carry[2].next_index).astype(jnp.int32)
+    inflow, arrive = sc.arrivals(inflow, tick, params)
+    pool, p_over = pr.insert(pool, arrive, tick)
+    n_new = jnp.sum(arrive).astype(jnp.int32)
+    rb, boxes, packed, invalid = rbt.places(rb, boxes, travel, tick, params)
+    rb, boxes, replanned, rejected = rbt.replan(rb, boxes, table, i, tick, params, tk)
+    rb, boxes, bounced = rbt.picks(rb, boxes, tick, params, tk)
+    pool, b_over = pr.give_back(pool, *bounced)
+    pool, lost = pr.checkout(pool, tick, tk)
+    pool, rb, boxes = plan(pool, rb, boxes, table, i, tick, inflow.seed, params, tk)
+    c = c.replace(
+        detected=c.detected + warm * n_new,
+        packed=c.packed + packed,
+        lost_unpicked=c.lost_unpicked + lost,
+        rejected=c.rejected + rejected,
+        overflow_lost=c.overflow_lost + warm * jnp.sum(p_over).astype(jnp.int32) + b_over,
+        invalidated=c.invalidated + invalid,
+        replanned=c.replanned + replanned,
+        boxes_entered=c.boxes_entered + warm * entered,
+        boxes_out=c.boxes_out + out,
+        box_overflow=c.box_overflow + box_over.astype(jnp.int32),
+    )
+    return (pool, rb, boxes, inflow, c, arrived + arrive.astype(jnp.int32)), None
+
+
+def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState:
+    n = params.cfg.ticks_per_step
+    step_tick = state.step * n
+    carry = (
+        state.products,
+        state.robots,
+        state.boxes,
+        state.inflow,
+        state.counters,
+        jnp.zeros((2,), jnp.int32),
+    )
+    carry, _ = jax.lax.scan(
+        lambda cr, i: _tick(cr, i, table, step_tick, params, tk), carry, jnp.arange(n)
+    )
+    pool, rb, boxes, inflow, c, arrived = carry
+    buckets = jnp.concatenate([state.buckets[1:], arrived[None]], axis=0)
+    return state.replace(
+        products=pool, robots=rb, boxes=boxes, inflow=inflow, counters=c, buckets=buckets
+    )
+
+
+def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
+    """Commit ``speed`` (m/s) for k + d and run one control step.
+
+    Returns:
+        (state, table): the state at k + 1 (observation history included) and the
+        committed travel table used (float32 [S*T+1] from instant k).
+    """
+    cfg = params.cfg
+    k = state.step
+    commands = delays.commit(state.commands, k, tk.delay_steps, speed)
+    targets = delays.targets(commands, k, k + tk.delay_steps, cfg.segments)
+    table, v_next = belts.travel_table(state.travel, state.v, targets, params)
+    state = _run_ticks(state.replace(commands=commands), table, params, tk)
+    counters = mt.add_accel(state.counters, v_next, state.v, k >= 0, params.a_max, cfg.control_s)
+    state = state.replace(
+        step=k + 1,
+        travel=table[cfg.ticks_per_step],
+        v=v_next,
+        v_prev=state.v,
+        counters=counters,
+        inflow=sc.update_rate(state.inflow, (k + 1) * cfg.ticks_per_step, params),
+    )
+    newest = k + tk.delay_steps
+    speeds = jnp.array(
+        [
+            [delays.latest(commands, newest), delays.latest(commands, newest, 1)],
+            [state.v, state.v_prev],
+        ]
+    )
+    fr = ob.frame(
+        speeds,
+        jnp.sum(state.buckets, axis=0),
+        state.products,
+        state.boxes,
+        table,
+        cfg.ticks_per_step,
+        state.step * cfg.ticks_per_step,
+        params,
+    )
+    return state.replace(history=ob.push(state.history, fr)), table
+
+
+def warm_speed(inflow: sc.InflowState, params: EnvParams) -> jnp.ndarray:
+    """Box belt speed of the warm-up: matched to its inflow unless set."""
+    matched = matched_speed(jnp.sum(inflow.warm_rate), params)
+    return jnp.where(params.warm_speed >= 0, params.warm_speed, matched)
+
+
+def reset(key: jax.Array, params: EnvParams) -> EnvState:
+    """A warm line at t = 0: a new scenario drawn from ``key``, after the warm-up.
+
+    The warm-up runs ``cfg.warmup_s`` of steady inflow at the scenario's mean rate
+    over its first minute, with the box belt at the matched speed and the delay ring
+    filled with it; what entered then is tagged and left out of every metric.
+    """
+    cfg = params.cfg
+    tk = ticks(params)
+    k_scen, k_state = jax.random.split(key)
+    inflow = sc.draw(k_scen, params)
+    v0 = warm_speed(inflow, params)
+    state = EnvState(
+        key=k_state,
+        step=jnp.int32(-cfg.warmup_steps),
+        travel=jnp.float32(0.0),
+        v=v0,
+        v_prev=v0,
+        commands=delays.init(cfg.max_delay_steps + 4, v0),
+        products=pr.init(cfg.product_capacity),
+        robots=rbt.init(cfg.queue_capacity),
+        boxes=bx.init(cfg.box_capacity),
+        inflow=inflow,
+        buckets=jnp.zeros((cfg.inflow_steps, 2), jnp.int32),
+        history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
+        counters=mt.init(),
+    )
+    state, _ = jax.lax.scan(
+        lambda s, _: (advance(s, v0, params, tk)[0], None), state, None, length=cfg.warmup_steps
+    )
+    return state
+
+
+def step(state: EnvState, action, params: EnvParams):
+    """Advance one control step with ``action`` in [-1, 1].
+
+    A NaN or infinite action is counted in ``actions_nonfinite`` and the previous
+    command is held; an action outside [-1, 1] is clipped and counted in
+    ``actions_clipped``.
+
+    Returns:
+        (state, obs, reward, terminated, truncated, info).
+    """
+    tk = ticks(params)
+    action = jnp.asarray(action, jnp.float32)
+    finite = jnp.isfinite(action)
+    clipped = finite & (jnp.abs(action) > 1.0)
+    prev = delays.latest(state.commands, state.step - 1 + tk.delay_steps)
+    speed = jnp.where(finite, speed_of_action(jnp.clip(action, -1.0, 1.0), params), prev)
+    c0 = state.counters.replace(
+        actions_clipped=state.counters.actions_clipped + clipped.astype(jnp.int32),
+        actions_nonfinite=state.counters.actions_nonfinite + (~finite).astype(jnp.int32),
+    )
+    before = c0
+    state, _ = advance(state.replace(counters=c0), speed, params, tk)
+    c = state.counters
+    lost = jnp.sum(mt.lost(c) - mt.lost(before))
+    empty = jnp.sum(c.boxes_out[1] - before.boxes_out[1])
+    partial = jnp.sum(c.boxes_out[2] - before.boxes_out[2])
+    r = penalty(lost, empty, partial, speed - prev, params)
+    episode_steps = jnp.round(params.episode_s / params.cfg.control_s).astype(jnp.int32)
+    truncated = state.step >= episode_steps
+    info = dict(
+        lost_products=lost,
+        lost_empty_boxes=empty,
+        lost_partial_boxes=partial,
+        packed_products=jnp.sum(c.packed - before.packed),
+        performance_pct=mt.summary(c)["performance_pct"],
+        episode_step=state.step,
+    )
+    return state, observe(state, params), r, jnp.bool_(False), truncated, info

@@ -1,0 +1,229 @@
+"""The four delta robots: booked cycles, picks, places, holds and re-plans.
+
+Each robot keeps a FIFO queue of booked cycles (pick instant, place instant, box),
+filled by the scheduler in time order. At its pick instant a booked product moves to
+the robot's hand (a robot holds at most one product). At the place instant the slot
+is checked against the executed box position; a place outside the window (the belt
+ran at another speed than planned) is *invalidated*: the robot re-plans to the next
+free slot of its layer that it can reach while holding the product (at most
+``hold_s``, and before its next booked cycle), else the product is *rejected* (lost).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+from packline import boxes as bx
+from packline.belts import box_x, travel_at
+from packline.config import N_ROBOTS, EnvParams
+from packline.timing import Ticks
+
+FAR = 2**30
+PLACE_TOL = 1e-4  # m: float tolerance of the executed place-window check
+
+
+@struct.dataclass
+class Robots:
+    """Robot bookings and hands."""
+
+    free: jnp.ndarray  # int32 [4] tick at which the last booked cycle ends
+    cycles: jnp.ndarray  # int32 [4] cycles booked so far (jitter counter)
+    q_pick: jnp.ndarray  # int32 [4, Q] booked pick instants
+    q_place: jnp.ndarray  # int32 [4, Q] booked place instants (cycle end)
+    q_box: jnp.ndarray  # int32 [4, Q] booked box numbers
+    q_warm: jnp.ndarray  # bool [4, Q] booked product came in the warm-up
+    q_det: jnp.ndarray  # int32 [4, Q] booked product's detection tick
+    q_lane: jnp.ndarray  # int32 [4, Q] booked product's lane
+    q_head: jnp.ndarray  # int32 [4] next booking to execute
+    q_tail: jnp.ndarray  # int32 [4] bookings made
+    hand: jnp.ndarray  # bool [4] holding a product
+    hand_place: jnp.ndarray  # int32 [4] place instant of the held product
+    hand_box: jnp.ndarray  # int32 [4] its box number
+    hand_warm: jnp.ndarray  # bool [4]
+    hand_deadline: jnp.ndarray  # int32 [4] last instant it may be held to
+    pending: jnp.ndarray  # bool [4] invalidated place waiting for its re-plan
+
+
+def init(queue: int) -> Robots:
+    zq = jnp.zeros((N_ROBOTS, queue), jnp.int32)
+    z = jnp.zeros((N_ROBOTS,), jnp.int32)
+    f = jnp.zeros((N_ROBOTS,), bool)
+    return Robots(
+        free=jnp.full((N_ROBOTS,), -FAR, jnp.int32),
+        cycles=z,
+        q_pick=zq,
+        q_place=zq,
+        q_box=zq,
+        q_warm=jnp.zeros((N_ROBOTS, queue), bool),
+        q_det=zq,
+        q_lane=zq,
+        q_head=z,
+        q_tail=z,
+        hand=f,
+        hand_place=z,
+        hand_box=z,
+        hand_warm=f,
+        hand_deadline=z,
+        pending=f,
+    )
+
+
+def window(params: EnvParams):
+    """Place windows of the four robots, float32 [4] each (lo, hi)."""
+    return params.robot_x - params.place_half, params.robot_x + params.place_half
+
+
+def book(rb: Robots, onehot, pick, place, box, warm, det, lane) -> Robots:
+    """Append a booked cycle to the robot ``onehot`` (bool [4]; all False: none)."""
+    q = rb.q_pick.shape[1]
+    slot = onehot[:, None] & (jnp.arange(q)[None, :] == jnp.mod(rb.q_tail, q)[:, None])
+    return rb.replace(
+        free=jnp.where(onehot, place, rb.free),
+        cycles=rb.cycles + onehot.astype(jnp.int32),
+        q_pick=jnp.where(slot, pick, rb.q_pick),
+        q_place=jnp.where(slot, place, rb.q_place),
+        q_box=jnp.where(slot, box, rb.q_box),
+        q_warm=jnp.where(slot, warm, rb.q_warm),
+        q_det=jnp.where(slot, det, rb.q_det),
+        q_lane=jnp.where(slot, lane, rb.q_lane),
+        q_tail=rb.q_tail + onehot.astype(jnp.int32),
+    )
+
+
+def _head(rb: Robots, field):
+    q = field.shape[1]
+    sel = jnp.arange(q)[None, :] == jnp.mod(rb.q_head, q)[:, None]
+    return jnp.sum(jnp.where(sel, field, 0), axis=1)
+
+
+def next_start(rb: Robots, tk: Ticks) -> jnp.ndarray:
+    """Start of each robot's next booked cycle (int32 [4]; FAR if none)."""
+    has = rb.q_tail > rb.q_head
+    return jnp.where(has, _head(rb, rb.q_pick) - tk.pick, FAR)
+
+
+def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
+    """Booked picks due at ``tick`` move to the robots' hands.
+
+    A robot still holding a product (a re-plan ran into its next cycle) skips the
+    pick: that booking is cancelled, its slot released and its product handed back
+    to the scheduler as unassigned.
+
+    Returns:
+        (robots, boxes, bounced): bounced has bool [4] and the products' detection
+        ticks, lanes and tags (int32 [4], int32 [4], bool [4]).
+    """
+    due = (rb.q_tail > rb.q_head) & (_head(rb, rb.q_pick) == tick)
+    bounce = due & rb.hand
+    take = due & ~rb.hand
+    box = _head(rb, rb.q_box)
+    hit = bounce[:, None] & boxes.active[None, :] & (boxes.index[None, :] == box[:, None])
+    layers = params.robot_layer[:, None] == jnp.arange(2)[None, :]
+    sub = jnp.sum(hit[:, :, None] & layers[:, None, :], axis=0).astype(jnp.int32)
+    boxes = boxes.replace(reserved=boxes.reserved - sub)
+    warm = _head(rb, rb.q_warm.astype(jnp.int32)) > 0
+    place = _head(rb, rb.q_place)
+    rb2 = rb.replace(
+        hand=rb.hand | take,
+        hand_place=jnp.where(take, place, rb.hand_place),
+        hand_box=jnp.where(take, box, rb.hand_box),
+        hand_warm=jnp.where(take, warm, rb.hand_warm),
+        hand_deadline=jnp.where(take, place + tk.hold, rb.hand_deadline),
+        q_head=rb.q_head + due.astype(jnp.int32),
+    )
+    return rb2, boxes, (bounce, _head(rb, rb.q_det), _head(rb, rb.q_lane), warm)
+
+
+def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams):
+    """Execute the places due at ``tick``, robots in order (bottoms first).
+
+    Returns:
+        (robots, boxes, packed, invalidated): int32 [2] counts by tag.
+    """
+    lo, hi = window(params)
+    packed = jnp.zeros((2,), jnp.int32)
+    invalid = jnp.zeros((2,), jnp.int32)
+    hand, pending = rb.hand, rb.pending
+    for r in range(N_ROBOTS):
+        layer = params.robot_layer[r]
+        due = rb.hand[r] & ~rb.pending[r] & (rb.hand_place[r] == tick)
+        hit = boxes.active & (boxes.index == rb.hand_box[r])
+        x = box_x(rb.hand_box[r], travel, params)
+        inside = (x >= lo[r] - PLACE_TOL) & (x <= hi[r] + PLACE_TOL)
+        bottom_full = jnp.sum(jnp.where(hit, boxes.placed[:, 0], 0)) >= params.slots_per_layer
+        ok = due & jnp.any(hit) & inside & ((layer == 0) | bottom_full)
+        bad = due & ~ok
+        boxes = bx.place(boxes, hit & ok, layer)
+        boxes = bx.release(boxes, hit & bad, layer)
+        tag = jnp.arange(2) == rb.hand_warm[r].astype(jnp.int32)
+        packed = packed + (tag & ok).astype(jnp.int32)
+        invalid = invalid + (tag & bad).astype(jnp.int32)
+        me = jnp.arange(N_ROBOTS) == r
+        hand = hand & ~(me & ok)
+        pending = pending | (me & bad)
+    return rb.replace(hand=hand, pending=pending), boxes, packed, invalid
+
+
+def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, tk: Ticks):
+    """Re-plan the first robot with an invalidated place (one per tick).
+
+    Candidate instants are spread over the hold; the earliest one at which a box of
+    the robot's pattern with a free slot in its layer is in reach wins.
+
+    Returns:
+        (robots, boxes, replanned, rejected): int32 [2] counts by tag.
+    """
+    n = params.cfg.replan_candidates
+    any_p = jnp.any(rb.pending)
+    r = jnp.argmax(rb.pending)
+    onehot_r = (jnp.arange(N_ROBOTS) == r) & any_p
+    limit = rb.hand_deadline[r]
+    step = jnp.maximum((tk.hold + n - 1) // n, 1)
+    m = jnp.arange(1, n + 1, dtype=jnp.int32) * step
+    instants = tick + m
+    lo, hi = window(params)
+    layer = jnp.full((n,), params.robot_layer[r])
+    ok, onehot = bx.candidates(
+        boxes,
+        travel_at(table, offset + m),
+        jnp.full((n,), params.robot_pattern[r]),
+        layer,
+        jnp.full((n,), lo[r]),
+        jnp.full((n,), hi[r]),
+        instants,
+        params,
+    )
+    ok = ok & (instants <= limit) & any_p
+    found = jnp.any(ok)
+    first = jnp.argmax(ok)
+    sel = onehot[first] & found
+    when = instants[first]
+    boxes = bx.reserve(boxes, sel, params.robot_layer[r], when)
+    box = jnp.sum(jnp.where(sel, boxes.index, 0))
+    fix = onehot_r & found
+    drop = onehot_r & ~found
+    tag = jnp.arange(2) == rb.hand_warm[r].astype(jnp.int32)
+    rb = rb.replace(
+        hand_place=jnp.where(fix, when, rb.hand_place),
+        hand_box=jnp.where(fix, box, rb.hand_box),
+        free=jnp.where(fix, jnp.maximum(rb.free, when), rb.free),
+        hand=rb.hand & ~drop,
+        pending=rb.pending & ~onehot_r,
+    )
+    return (
+        rb,
+        boxes,
+        (tag & found & any_p).astype(jnp.int32),
+        (tag & ~found & any_p).astype(jnp.int32),
+    )
+
+
+def count(rb: Robots) -> jnp.ndarray:
+    """Products booked or held by robots, by tag (int32 [2])."""
+    q = rb.q_pick.shape[1]
+    age = jnp.mod(jnp.arange(q)[None, :] - jnp.mod(rb.q_head, q)[:, None], q)
+    live = age < (rb.q_tail - rb.q_head)[:, None]
+    held = jnp.stack([jnp.sum(rb.hand & ~rb.hand_warm), jnp.sum(rb.hand & rb.hand_warm)])
+    queued = jnp.stack([jnp.sum(live & ~rb.q_warm), jnp.sum(live & rb.q_warm)])
+    return (held + queued).astype(jnp.int32)

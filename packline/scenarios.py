@@ -1,0 +1,268 @@
+"""Product inflow: exact replay of a recorded trace, or in-graph randomisation.
+
+Every episode of the randomised inflow draws, per lane, a base rate in 120-135
+products/min, a slow drift, an oscillation, sustained steps, dips and one-lane
+stoppages (up to 8 s) followed by a catch-up surge at the minimum headway. The
+rate is evaluated once per control step; interarrival gaps are drawn per arrival
+with counter-based hash noise (see :mod:`packline.rng`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from packline import rng
+from packline.config import EnvConfig, EnvParams, default_scenario
+from packline.timing import to_ticks
+
+WARM_JITTER = 0.03  # relative interarrival jitter of the steady warm-up inflow
+_BIG_TICK = 2**30
+
+
+@struct.dataclass
+class InflowState:
+    """Inflow generator state and the episode's scenario draw."""
+
+    seed: jnp.ndarray  # uint32 [] hash seed of this episode
+    next_tick: jnp.ndarray  # int32 [2] next arrival tick per lane (generated modes)
+    count: jnp.ndarray  # int32 [2] products detected per lane since t = 0 (trace pointer)
+    warm_count: jnp.ndarray  # int32 [2] products detected in the warm-up
+    backlog: jnp.ndarray  # float32 [2] products held back by a stoppage, to catch up
+    rate: jnp.ndarray  # float32 [2] current randomised rate, products/s
+    base: jnp.ndarray  # float32 [2] base rate, products/s
+    spread: jnp.ndarray  # float32 [2] interarrival spread (0 steady .. 1 shifted exp.)
+    wave: jnp.ndarray  # float32 [2, 2, 3] (drift, oscillation) x (amp, period s, phase)
+    steps: jnp.ndarray  # float32 [2, 2, 2] (two steps) x (time s, relative size)
+    dips: jnp.ndarray  # float32 [2, E, 3] (centre s, width s, depth)
+    stop_start: jnp.ndarray  # int32 [2, E] stoppage start tick (huge: inactive)
+    stop_end: jnp.ndarray  # int32 [2, E] stoppage end tick
+    warm_rate: jnp.ndarray  # float32 [2] steady warm-up rate, products/s
+
+
+def _uniform(key, shape, lo, hi):
+    return jax.random.uniform(key, shape, jnp.float32, lo, hi)
+
+
+def draw(key: jax.Array, params: EnvParams) -> InflowState:
+    """Draw an episode's inflow scenario (used for randomised episodes).
+
+    Args:
+        key: PRNG key of this episode's scenario.
+        params: machine parameters (``params.scenario`` holds the ranges).
+
+    Returns:
+        A fresh :class:`InflowState` positioned at the start of the warm-up.
+    """
+    sp, cfg = params.scenario, params.cfg
+    e, horizon = cfg.scenario_events, params.episode_s
+    ks = jax.random.split(key, 13)
+    on = jax.random.uniform(ks[0], (2, 3, e)) < sp.event_prob
+    on = on & ~sp.steady
+    wave = jnp.stack(
+        [
+            jnp.stack(
+                [_uniform(ks[1], (2,), 0, sp.drift_amp), _uniform(ks[2], (2,), 300, 1200)], -1
+            ),
+            jnp.stack([_uniform(ks[3], (2,), 0, sp.osc_amp), _uniform(ks[4], (2,), 20, 120)], -1),
+        ],
+        1,
+    )
+    wave = jnp.concatenate([wave, _uniform(ks[5], (2, 2, 1), 0, 2 * jnp.pi)], -1)
+    wave = wave * jnp.where(sp.steady, jnp.array([0.0, 1.0, 1.0]), 1.0)
+    steps = jnp.stack(
+        [_uniform(ks[6], (2, 2), 0, horizon), _uniform(ks[7], (2, 2), -sp.step_amp, sp.step_amp)],
+        -1,
+    ) * jnp.where(sp.steady, jnp.array([1.0, 0.0]), 1.0)
+    dips = jnp.stack(
+        [
+            _uniform(ks[8], (2, e), 0, horizon),
+            _uniform(ks[9], (2, e), 5, 30),
+            _uniform(ks[10], (2, e), 0.05, 1.0) * sp.dip_depth * on[:, 0],
+        ],
+        -1,
+    )
+    k_stop = jax.random.split(ks[11], 3)
+    start = to_ticks(_uniform(k_stop[0], (2, e), 0, horizon), cfg.dt)
+    dur = to_ticks(_uniform(k_stop[1], (2, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0)), cfg.dt)
+    stop_on = on[:, 1] & (sp.stop_max_s > 0)
+    base = _uniform(k_stop[2], (2,), sp.rate_lo, sp.rate_hi) / 60.0
+    spread = jax.random.uniform(ks[12], (2,), jnp.float32, sp.cv_lo, sp.cv_hi)
+    state = InflowState(
+        seed=jax.random.bits(jax.random.fold_in(key, 7), (), jnp.uint32),
+        next_tick=jnp.full((2,), -_BIG_TICK, jnp.int32),
+        count=jnp.zeros((2,), jnp.int32),
+        warm_count=jnp.zeros((2,), jnp.int32),
+        backlog=jnp.zeros((2,), jnp.float32),
+        rate=base,
+        base=base,
+        spread=spread,
+        wave=wave,
+        steps=steps,
+        dips=dips,
+        stop_start=jnp.where(stop_on, start, _BIG_TICK),
+        stop_end=jnp.where(stop_on, start + dur, _BIG_TICK),
+        warm_rate=base,
+    )
+    first_minute = jnp.arange(60, dtype=jnp.float32) + 0.5
+    warm = jnp.mean(jax.vmap(lambda t: rate_at(state, t, params))(first_minute), axis=0)
+    warm = jnp.where(sp.use_trace, sp.warm_rate, warm)
+    return state.replace(warm_rate=warm, rate=rate_at(state, jnp.float32(0.0), params))
+
+
+def rate_at(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
+    """Randomised rate of both lanes at ``t_s`` seconds (float32 [2], products/s)."""
+    amp, period, phase = state.wave[..., 0], state.wave[..., 1], state.wave[..., 2]
+    rel = 1.0 + jnp.sum(amp * jnp.sin(2 * jnp.pi * t_s / period + phase), axis=-1)
+    rel = rel + jnp.sum(jnp.where(t_s >= state.steps[..., 0], state.steps[..., 1], 0.0), axis=-1)
+    c, w, d = state.dips[..., 0], state.dips[..., 1], state.dips[..., 2]
+    dip = jnp.sum(d * jnp.exp(-0.5 * jnp.square((t_s - c) / w)), axis=-1)
+    rate = state.base * rel * (1.0 - jnp.minimum(dip, 0.9))
+    return jnp.clip(rate, 0.05, 0.95 / params.product_headway_s)
+
+
+def update_rate(state: InflowState, tick, params: EnvParams) -> InflowState:
+    """Re-evaluate the randomised rate at a control instant."""
+    t_s = tick.astype(jnp.float32) * params.cfg.dt
+    return state.replace(rate=rate_at(state, t_s, params))
+
+
+def _gap_ticks(state: InflowState, tick, params: EnvParams):
+    """Interarrival gap after an arrival at ``tick`` in each lane (int32 [2] ticks)."""
+    dt, h = params.cfg.dt, params.product_headway_s
+    warm = tick < 0
+    rate = jnp.where(warm, state.warm_rate, state.rate)
+    counter = jnp.where(warm, state.warm_count, state.count + 1_000_000)
+    lanes = jnp.arange(2)
+    u = rng.uniform(state.seed, lanes, counter)
+    z = rng.normal(state.seed, lanes + 4, counter)
+    mean = 1.0 / rate
+    random_gap = mean + (mean - h) * state.spread * (-jnp.log(u) - 1.0)
+    steady_jitter = jnp.where(warm, WARM_JITTER, params.scenario.cv_lo)
+    steady_gap = mean * (1.0 + steady_jitter * z)
+    steady = warm | params.scenario.steady
+    gap = jnp.where(steady, steady_gap, random_gap)
+    catch_up = (state.backlog >= 1.0) & ~warm
+    gap = jnp.where(catch_up, h * (1.0 + 0.15 * u), gap)
+    gap = jnp.maximum(gap, h)
+    used = jnp.where(catch_up, jnp.maximum(1.0 - rate * gap, 0.0), 0.0)
+    return jnp.maximum(jnp.ceil(gap / dt - 1e-4).astype(jnp.int32), 1), used
+
+
+def arrivals(state: InflowState, tick, params: EnvParams):
+    """Products detected in each lane at ``tick``.
+
+    Args:
+        state: inflow state.
+        tick: int32 [] current tick (negative in the warm-up).
+        params: machine parameters.
+
+    Returns:
+        (state, arrive): the advanced state and bool [2] arrivals (lane 0, lane 1).
+    """
+    sp = params.scenario
+    warm = tick < 0
+    stopped = jnp.any((tick >= state.stop_start) & (tick < state.stop_end), axis=-1)
+    stopped = stopped & ~warm & ~sp.use_trace
+    due = tick >= state.next_tick
+    gen_arrive = due & ~stopped
+    lane_idx = jnp.minimum(state.count, sp.trace_ticks.shape[1] - 1)
+    head = jnp.take_along_axis(sp.trace_ticks, lane_idx[:, None], axis=1)[:, 0]
+    trace_arrive = (head <= tick) & (state.count < sp.trace_len)
+    arrive = jnp.where(warm | ~sp.use_trace, gen_arrive, trace_arrive)
+    gap, used = _gap_ticks(state, tick, params)
+    next_tick = jnp.where(gen_arrive, tick + gap, state.next_tick)
+    backlog = state.backlog + jnp.where(stopped, state.rate * params.cfg.dt, 0.0)
+    backlog = jnp.where(gen_arrive, jnp.maximum(backlog - used, 0.0), backlog)
+    new = state.replace(
+        next_tick=next_tick,
+        backlog=backlog,
+        count=state.count + (arrive & ~warm),
+        warm_count=state.warm_count + (arrive & warm),
+    )
+    return new, arrive
+
+
+# ----------------------------------------------------------------------- host side
+
+
+def steady_scenario(rate_per_min: float, jitter: float = 0.03, cfg: EnvConfig | None = None):
+    """Steady inflow at ``rate_per_min`` per lane with relative interarrival jitter."""
+    cfg = cfg or EnvConfig()
+    f = jnp.float32
+    return default_scenario(cfg).replace(
+        rate_lo=f(rate_per_min),
+        rate_hi=f(rate_per_min),
+        cv_lo=f(jitter),
+        cv_hi=f(jitter),
+        steady=jnp.bool_(True),
+        stop_max_s=f(0.0),
+    )
+
+
+class TraceTickError(ValueError):
+    """A trace the tick cannot represent (two products of one lane in one tick)."""
+
+
+def trace_ticks(times_s: np.ndarray, lanes: np.ndarray, dt: float, name: str = "trace"):
+    """Detection ticks of each lane, checked for one product per lane per tick.
+
+    Returns:
+        list of two int64 arrays of ticks (lane 0, lane 1).
+
+    Raises:
+        TraceTickError: naming the file and the two rows that share a tick.
+    """
+    ticks = np.rint(np.asarray(times_s, np.float64) / dt).astype(np.int64)
+    out = []
+    for lane in (0, 1):
+        rows = np.flatnonzero(lanes == lane)
+        t = ticks[rows]
+        same = np.flatnonzero(np.diff(t) <= 0)
+        if same.size:
+            i = same[0]
+            raise TraceTickError(
+                f"{name}: lane {lane} rows {rows[i] + 2} and {rows[i + 1] + 2} fall in one "
+                f"tick of {dt} s; use a smaller --dt"
+            )
+        out.append(t)
+    return out
+
+
+def trace_scenario(
+    times_s, lanes, cfg: EnvConfig, name: str = "trace", capacity: int | None = None
+):
+    """ScenarioParams replaying a trace exactly, and the cfg with room for it.
+
+    Args:
+        times_s: float [N] detection times, sorted.
+        lanes: int [N] lane of each detection.
+        cfg: static configuration (its ``trace_capacity`` is raised if needed).
+        name: used in error messages.
+        capacity: padded length per lane (default: next multiple of 512).
+
+    Returns:
+        (scenario, cfg).
+    """
+    per_lane = trace_ticks(times_s, lanes, cfg.dt, name)
+    longest = max(len(t) for t in per_lane)
+    capacity = capacity or max(512, -(-longest // 512) * 512)
+    if capacity < longest:
+        raise ValueError(f"{name}: {longest} products in one lane exceed capacity {capacity}")
+    padded = np.full((2, capacity), _BIG_TICK, np.int32)
+    for lane, t in enumerate(per_lane):
+        padded[lane, : len(t)] = t
+    times = np.asarray(times_s, np.float64)
+    warm = [np.count_nonzero((np.asarray(lanes) == ln) & (times < 60.0)) / 60.0 for ln in (0, 1)]
+    cfg = dataclasses.replace(cfg, trace_capacity=capacity)
+    sc = default_scenario(cfg).replace(
+        use_trace=jnp.bool_(True),
+        trace_ticks=jnp.asarray(padded),
+        trace_len=jnp.asarray([len(t) for t in per_lane], jnp.int32),
+        warm_rate=jnp.asarray(np.maximum(warm, 0.5), jnp.float32),
+    )
+    return sc, cfg

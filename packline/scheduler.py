@@ -1,0 +1,104 @@
+"""The machine's default scheduler (its own control system).
+
+A product is planned when it reaches the planning point, and retried every tick
+while unassigned. For robots R1..R4 in order: the earliest pick instant at which
+the robot is free and the product is in its pick window; the place instant is the
+end of that cycle; the box is the most downstream box of the robot's pattern with a
+free slot in its layer that, moved by the committed travel, lies in the robot's
+place window at that instant (see :func:`packline.boxes.candidates`). The first
+robot with both gets the product.
+
+Each tick makes ``cfg.plan_attempts`` attempts, sequentially; each takes the
+eligible product tried longest ago (new products first, then the oldest), so a
+queue of waiting products is retried round-robin.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from packline import boxes as bx
+from packline import products as pr
+from packline import rng
+from packline import robots as rbt
+from packline.belts import travel_at
+from packline.config import N_ROBOTS, EnvParams
+from packline.timing import Ticks
+
+_STREAM_JITTER = 100
+
+
+def cycle_ticks(rb: rbt.Robots, seed, params: EnvParams, tk: Ticks) -> jnp.ndarray:
+    """Executed cycle length of each robot's next booking (int32 [4])."""
+    z = rng.normal(seed, _STREAM_JITTER + jnp.arange(N_ROBOTS), rb.cycles)
+    jittered = jnp.round(tk.cycle.astype(jnp.float32) * (1.0 + params.cycle_cv * z))
+    jittered = jnp.maximum(jittered.astype(jnp.int32), tk.cycle_min)
+    return jnp.where(params.cycle_cv > 0, jittered, tk.cycle)
+
+
+def _select(pool: pr.ProductPool, tick, tk: Ticks):
+    """The product to plan next: one-hot bool [P] and whether there is one."""
+    eligible = pool.active & (tick >= pool.det + tk.plan)
+    since = jnp.clip(tick - pool.last_try, 0, 4095)
+    age = jnp.clip(tick - pool.det, 0, 4095)
+    key = jnp.where(eligible, since * 4096 + age, -1)
+    i = jnp.argmax(key)
+    return jnp.arange(key.shape[0]) == i, jnp.any(eligible)
+
+
+def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
+    """One planning attempt.
+
+    Args:
+        pool: unassigned products.
+        rb: robots.
+        boxes: box ring.
+        table: float32 [S*T+1] committed travel from the current control instant.
+        offset: int32 [] ticks from that instant to ``tick``.
+        tick: int32 [] current tick.
+        seed: uint32 [] episode seed (cycle jitter).
+        params, tk: machine parameters and their ticks.
+
+    Returns:
+        (pool, robots, boxes).
+    """
+    sel, any_p = _select(pool, tick, tk)
+    det = jnp.sum(jnp.where(sel, pool.det, 0))
+    lane = jnp.sum(jnp.where(sel, pool.lane, 0))
+    warm = jnp.any(sel & pool.warm)
+    room = (rb.q_tail - rb.q_head) < rb.q_pick.shape[1]
+    pick = jnp.maximum(jnp.maximum(det + tk.enter, rb.free + tk.pick), tick + tk.pick)
+    can_pick = (pick <= det + tk.exit) & room
+    place = pick + tk.place
+    lo, hi = rbt.window(params)
+    ok_box, onehot = bx.candidates(
+        boxes,
+        travel_at(table, offset + (place - tick)),
+        params.robot_pattern,
+        params.robot_layer,
+        lo,
+        hi,
+        place,
+        params,
+    )
+    valid = can_pick & ok_box & any_p
+    r = jnp.argmax(valid)
+    chosen = (jnp.arange(N_ROBOTS) == r) & jnp.any(valid)
+    start = pick[r] - tk.pick
+    end = start + cycle_ticks(rb, seed, params, tk)[r]
+    box_sel = onehot[r] & jnp.any(valid)
+    box = jnp.sum(jnp.where(box_sel, boxes.index, 0))
+    rb = rbt.book(rb, chosen, pick[r], end, box, warm, det, lane)
+    boxes = bx.reserve(boxes, box_sel, params.robot_layer[r], end)
+    pool = pool.replace(
+        active=pool.active & ~(sel & jnp.any(valid)),
+        last_try=jnp.where(sel & any_p, tick, pool.last_try),
+    )
+    return pool, rb, boxes
+
+
+def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
+    """All planning attempts of one tick (``cfg.plan_attempts``, sequential)."""
+    for _ in range(params.cfg.plan_attempts):
+        pool, rb, boxes = attempt(pool, rb, boxes, table, offset, tick, seed, params, tk)
+    return pool, rb, boxes

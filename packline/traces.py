@@ -1,0 +1,274 @@
+"""Loading of vision-system detection traces.
+
+A trace is a CSV file with the header ``time_s,lane`` and one row per product
+detected by the vision system: ``time_s`` is the detection time in seconds
+from the start of the recording (non-negative, sorted non-decreasing) and
+``lane`` is the integer 0 or 1. Extra columns are allowed and ignored, the
+column order is free, a UTF-8 byte-order mark is accepted and blank lines at
+the end of the file are skipped.
+
+Every malformed file is refused with a :class:`TraceError` whose message names
+the file and, where it applies, the 1-based line number in the file (the
+header is line 1) and the column.
+
+The seven validation traces ship as package data in ``packline/data/validation``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib.resources
+import io
+import math
+import os
+import pathlib
+import re
+from collections.abc import Iterator
+
+import numpy as np
+
+TIME_COLUMN = "time_s"
+LANE_COLUMN = "lane"
+LANES = ("0", "1")
+
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_SCENARIO = re.compile(r"scenario_(\d+)")
+
+
+class TraceError(ValueError):
+    """A trace file that cannot be read or does not follow the trace format.
+
+    Attributes:
+        path: The file, as given to :func:`load_trace`.
+        reason: What is wrong, without the location.
+        line: 1-based line number in the file (header is line 1), if any.
+        column: Name of the offending column, if any.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        reason: str,
+        *,
+        line: int | None = None,
+        column: str | None = None,
+    ) -> None:
+        self.path = os.fspath(path)
+        self.reason = reason
+        self.line = line
+        self.column = column
+        where = self.path
+        if line is not None:
+            where += f", line {line}"
+        if column is not None:
+            where += f", column '{column}'"
+        super().__init__(f"{where}: {reason}")
+
+    def __reduce__(self):
+        """Support pickling despite the keyword-only constructor."""
+        kwargs = {"line": self.line, "column": self.column}
+        return (_rebuild_trace_error, (self.path, self.reason, kwargs))
+
+
+def _rebuild_trace_error(path: str, reason: str, kwargs: dict) -> TraceError:
+    return TraceError(path, reason, **kwargs)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Trace:
+    """Detections of one recording, in time order.
+
+    The arrays are stored read-only. Equality is identity (comparing arrays
+    element-wise is left to the caller).
+
+    Attributes:
+        name: File stem, e.g. ``"scenario_1"``.
+        path: Path of the file the trace was read from.
+        times_s: float64 ``[N]`` detection times in seconds, sorted.
+        lanes: int32 ``[N]`` lane of each detection, 0 or 1.
+    """
+
+    name: str
+    path: str
+    times_s: np.ndarray
+    lanes: np.ndarray
+
+    def __post_init__(self) -> None:
+        times = np.array(self.times_s, dtype=np.float64)
+        lanes = np.array(self.lanes, dtype=np.int32)
+        if times.ndim != 1 or times.shape != lanes.shape:
+            raise ValueError(
+                f"times_s and lanes must be 1-D of equal length, got {times.shape} "
+                f"and {lanes.shape}"
+            )
+        times.flags.writeable = False
+        lanes.flags.writeable = False
+        object.__setattr__(self, "times_s", times)
+        object.__setattr__(self, "lanes", lanes)
+
+    @property
+    def duration_s(self) -> float:
+        """Last detection time rounded up to the whole second (0.0 if empty)."""
+        if len(self.times_s) == 0:
+            return 0.0
+        return float(math.ceil(self.times_s[-1]))
+
+    def __len__(self) -> int:
+        """Number of detections."""
+        return len(self.times_s)
+
+
+def _read_text(path: str | os.PathLike) -> str:
+    """Reads the whole file as UTF-8, dropping a byte-order mark."""
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as f:
+            return f.read()
+    except OSError as e:
+        raise TraceError(path, f"cannot read file ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise TraceError(path, f"not valid UTF-8 text ({e.reason})") from e
+
+
+def _csv_rows(path: str | os.PathLike, text: str) -> Iterator[tuple[int, list[str]]]:
+    """Yields ``(line_number, fields)`` for every non-blank row.
+
+    Blank lines are only allowed at the end of the file.
+    """
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    blank_line = None
+    try:
+        for row in reader:
+            if not row or (len(row) == 1 and not row[0].strip()):
+                blank_line = blank_line or reader.line_num
+                continue
+            if blank_line is not None:
+                raise TraceError(path, "blank line before the end of the file", line=blank_line)
+            yield reader.line_num, row
+    except csv.Error as e:
+        raise TraceError(path, f"malformed CSV ({e})", line=reader.line_num) from e
+
+
+def _column_indices(path: str | os.PathLike, header: list[str] | None) -> tuple[int, int]:
+    """Finds the ``time_s`` and ``lane`` columns in the header row."""
+    if header is None:
+        raise TraceError(path, f"empty file: missing header '{TIME_COLUMN},{LANE_COLUMN}'")
+    names = [name.strip() for name in header]
+    indices = []
+    for column in (TIME_COLUMN, LANE_COLUMN):
+        count = names.count(column)
+        if count != 1:
+            problem = "missing" if count == 0 else "duplicated"
+            raise TraceError(path, f"{problem} column in header {header!r}", line=1, column=column)
+        indices.append(names.index(column))
+    return indices[0], indices[1]
+
+
+def _parse_float(path: str | os.PathLike, text: str, line: int, column: str) -> float:
+    """Parses a finite decimal number, refusing NaN, infinities and non-numbers."""
+    text = text.strip()
+    if not _DECIMAL.fullmatch(text):
+        try:
+            value = float(text)
+        except ValueError:
+            value = None
+        if value is None or math.isfinite(value):
+            raise TraceError(path, f"not a number: {text!r}", line=line, column=column)
+        raise TraceError(path, f"NaN or infinite value {text!r}", line=line, column=column)
+    value = float(text)
+    if not math.isfinite(value):
+        raise TraceError(path, f"value {text!r} overflows to infinity", line=line, column=column)
+    return value
+
+
+def _parse_time(path: str | os.PathLike, text: str, line: int, previous: float) -> float:
+    """Parses a detection time that is non-negative and not before ``previous``."""
+    value = _parse_float(path, text, line, TIME_COLUMN)
+    if value < 0.0:
+        raise TraceError(path, f"negative time {value!r}", line=line, column=TIME_COLUMN)
+    if value < previous:
+        raise TraceError(
+            path,
+            f"time {value!r} is before the previous row's {previous!r} (rows must be sorted)",
+            line=line,
+            column=TIME_COLUMN,
+        )
+    return value + 0.0  # normalises -0.0 to 0.0
+
+
+def _parse_lane(path: str | os.PathLike, text: str, line: int) -> int:
+    """Parses a lane, which must be written exactly as ``0`` or ``1``."""
+    text = text.strip()
+    if text in LANES:
+        return int(text)
+    value = _parse_float(path, text, line, LANE_COLUMN)
+    if value in (0.0, 1.0):
+        reason = f"lane must be written as the integer 0 or 1, got {text!r}"
+    else:
+        reason = f"lane must be 0 or 1, got {text!r}"
+    raise TraceError(path, reason, line=line, column=LANE_COLUMN)
+
+
+def load_trace(path: str | os.PathLike) -> Trace:
+    """Reads and validates one trace CSV file.
+
+    Args:
+        path: The CSV file.
+
+    Returns:
+        The trace, named after the file stem.
+
+    Raises:
+        TraceError: If the file cannot be read or breaks the trace format; the
+            message names the file, and the line and column where they apply.
+    """
+    rows = _csv_rows(path, _read_text(path))
+    header_line, header = next(rows, (1, None))
+    if header_line != 1:
+        raise TraceError(path, "blank line before the header", line=1)
+    time_index, lane_index = _column_indices(path, header)
+    times: list[float] = []
+    lanes: list[int] = []
+    for line, row in rows:
+        if len(row) != len(header):
+            raise TraceError(
+                path, f"expected {len(header)} fields like the header, got {len(row)}", line=line
+            )
+        previous = times[-1] if times else 0.0
+        times.append(_parse_time(path, row[time_index], line, previous))
+        lanes.append(_parse_lane(path, row[lane_index], line))
+    if not times:
+        raise TraceError(path, "no data rows after the header")
+    name = pathlib.PurePath(os.fspath(path)).stem
+    return Trace(name=name, path=os.fspath(path), times_s=np.array(times), lanes=np.array(lanes))
+
+
+def validation_trace_paths() -> list[pathlib.Path]:
+    """Lists the packaged validation traces, sorted by scenario number.
+
+    Returns:
+        Paths of ``packline/data/validation/scenario_<n>.csv``, by ascending ``n``.
+
+    Raises:
+        FileNotFoundError: If the package data is missing or not on a file system.
+    """
+    folder = importlib.resources.files("packline") / "data" / "validation"
+    found = []
+    for entry in folder.iterdir() if folder.is_dir() else ():
+        match = _SCENARIO.fullmatch(pathlib.PurePath(entry.name).stem)
+        if match and entry.name.endswith(".csv"):
+            if not isinstance(entry, pathlib.Path):
+                raise FileNotFoundError(f"validation trace {entry} is not on a file system")
+            found.append((int(match.group(1)), entry))
+    if not found:
+        raise FileNotFoundError(f"no validation traces in package data folder {folder}")
+    return [entry for _, entry in sorted(found)]
+
+
+def load_validation_traces() -> list[Trace]:
+    """Loads the packaged validation traces, sorted by scenario number.
+
+    Returns:
+        One :class:`Trace` per file of :func:`validation_trace_paths`.
+    """
+    return [load_trace(path) for path in validation_trace_paths()]
