@@ -75,12 +75,17 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     boxes, out, box_over = bx.checkout_and_infeed(boxes, travel, tick, params)
     entered = (boxes.next_index > carry[2].next_index).astype(jnp.int32)
     inflow, arrive = sc.arrivals(inflow, tick, params)
-    pool, p_over = pr.insert(pool, arrive, tick)
     n_new = jnp.sum(arrive).astype(jnp.int32)
-    rb, boxes, packed, invalid = rbt.places(rb, boxes, travel, tick, params)
+    rb, boxes, packed, invalid, committed = rbt.places(rb, boxes, travel, tick, params, tk)
     rb, boxes, replanned, rejected = rbt.replan(rb, boxes, table, i, tick, params, tk)
-    rb, boxes, bounced = rbt.picks(rb, boxes, tick, params, tk)
-    pool, b_over = pr.give_back(pool, *bounced)
+    rb, boxes, (back, b_det, b_lane, b_warm) = rbt.picks(rb, boxes, tick, params, tk)
+    pool, p_over = pr.insert(
+        pool,
+        jnp.concatenate([arrive, back]),
+        jnp.concatenate([jnp.full((2,), tick), b_det]),
+        jnp.concatenate([jnp.arange(2, dtype=jnp.int32), b_lane]),
+        jnp.concatenate([jnp.full((2,), tick < 0), b_warm]),
+    )
     pool, lost = pr.checkout(pool, tick, tk)
     pool, rb, boxes = plan(pool, rb, boxes, table, i, tick, inflow.seed, params, tk)
     c = c.replace(
@@ -88,8 +93,9 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
         packed=c.packed + packed,
         lost_unpicked=c.lost_unpicked + lost,
         rejected=c.rejected + rejected,
-        overflow_lost=c.overflow_lost + warm * jnp.sum(p_over).astype(jnp.int32) + b_over,
+        overflow_lost=c.overflow_lost + p_over,
         invalidated=c.invalidated + invalid,
+        invalidated_committed=c.invalidated_committed + committed,
         replanned=c.replanned + replanned,
         boxes_entered=c.boxes_entered + warm * entered,
         boxes_out=c.boxes_out + out,
@@ -238,3 +244,22 @@ def step(state: EnvState, action, params: EnvParams):
         episode_step=state.step,
     )
     return state, observe(state, params), r, jnp.bool_(False), truncated, info
+
+
+def in_machine(state: EnvState):
+    """Products and boxes in the machine, counted directly (int32 [2] each, by tag)."""
+    products = pr.count(state.products) + rbt.count(state.robots)
+    return products, bx.count(state.boxes)
+
+
+def balance(state: EnvState):
+    """Conservation residuals (int32 [2] each, by tag): zero when it holds.
+
+    products: detected - packed - lost - in the machine;
+    boxes: entered - out - in the machine.
+    """
+    c = state.counters
+    products, boxes = in_machine(state)
+    p = c.detected - c.packed - mt.lost(c) - products
+    b = c.boxes_entered - jnp.sum(c.boxes_out, axis=0) - boxes
+    return p, b

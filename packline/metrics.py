@@ -20,6 +20,7 @@ class Counters:
     rejected: jnp.ndarray  # [2] invalidated place with no re-plan
     overflow_lost: jnp.ndarray  # [2] found no product slot (capacity overflow)
     invalidated: jnp.ndarray  # [2] places invalidated at execution
+    invalidated_committed: jnp.ndarray  # [2] of those, planned within creation + gamma + delta
     replanned: jnp.ndarray  # [2] invalidated places re-planned
     boxes_entered: jnp.ndarray  # [2]
     boxes_out: jnp.ndarray  # [3, 2] (full, empty, partly filled) x tag
@@ -42,6 +43,7 @@ def init() -> Counters:
         rejected=z2,
         overflow_lost=z2,
         invalidated=z2,
+        invalidated_committed=z2,
         replanned=z2,
         boxes_entered=z2,
         boxes_out=jnp.zeros((3, 2), jnp.int32),
@@ -87,6 +89,7 @@ def summary(c: Counters) -> dict:
         products_rejected=c.rejected[0],
         products_replanned=c.replanned[0],
         places_invalidated=c.invalidated[0],
+        places_invalidated_committed=c.invalidated_committed[0],
         performance_pct=jnp.where(decided > 0, 100.0 * packed / jnp.maximum(decided, 1), jnp.nan),
         quality_pct=jnp.where(boxes_out > 0, 100.0 * out[0] / jnp.maximum(boxes_out, 1), jnp.nan),
         boxes_entered=c.boxes_entered[0],

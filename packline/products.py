@@ -42,64 +42,39 @@ def init(capacity: int) -> ProductPool:
     )
 
 
-def insert(pool: ProductPool, arrive: jnp.ndarray, tick):
-    """Insert the products detected at ``tick`` (lane 0 first).
+def insert(pool: ProductPool, put, det, lane, warm):
+    """Insert up to N products in one pass (in order, at the ring's head).
 
     Args:
         pool: the pool.
-        arrive: bool [2] a product was detected in lane 0 / lane 1.
-        tick: int32 [] current tick.
+        put: bool [N] which items enter (arrivals, cancelled bookings).
+        det, lane: int32 [N] detection ticks and lanes; warm: bool [N] tags.
 
     Returns:
-        (pool, overflow): overflow is bool [2], a product that found no free slot.
+        (pool, overflow): overflow is int32 [2] by tag, items that found their ring
+        slot still occupied (counted lost by the caller, never silently dropped).
     """
     cap = pool.active.shape[0]
-    idx = jnp.arange(cap)
-    overflow = []
-    for lane in range(2):
-        slot = jnp.mod(pool.head, cap)
-        hit = (idx == slot) & arrive[lane]
-        free = ~jnp.any(hit & pool.active)
-        put = hit & free
-        pool = pool.replace(
-            active=pool.active | put,
-            det=jnp.where(put, tick, pool.det),
-            lane=jnp.where(put, lane, pool.lane),
-            warm=jnp.where(put, tick < 0, pool.warm),
-            last_try=jnp.where(put, NEVER, pool.last_try),
-            head=pool.head + arrive[lane].astype(jnp.int32),
-        )
-        overflow.append(arrive[lane] & ~free)
-    return pool, jnp.stack(overflow)
+    order = jnp.cumsum(put.astype(jnp.int32)) - 1
+    slot = jnp.mod(pool.head + order, cap)
+    hit = put[:, None] & (jnp.arange(cap)[None, :] == slot[:, None])  # [N, P]
+    taken = jnp.any(hit & pool.active[None, :], axis=1)
+    hit = hit & ~taken[:, None]
+    new = jnp.any(hit, axis=0)
 
+    def pick(values, old):
+        return jnp.where(new, jnp.sum(jnp.where(hit, values[:, None], 0), axis=0), old)
 
-def give_back(pool: ProductPool, back, det, lane, warm):
-    """Return cancelled bookings to the pool as unassigned products.
-
-    Args:
-        back: bool [R] a booking of robot r was cancelled.
-        det, lane: int32 [R] their detection ticks and lanes; warm: bool [R].
-
-    Returns:
-        (pool, overflow): overflow int32 [2] by tag (no free slot: counted lost).
-    """
-    cap = pool.active.shape[0]
-    idx = jnp.arange(cap)
-    over = jnp.zeros((2,), jnp.int32)
-    for r in range(back.shape[0]):
-        slot = idx == jnp.mod(pool.head, cap)
-        free = ~jnp.any(slot & pool.active)
-        put = slot & free & back[r]
-        pool = pool.replace(
-            active=pool.active | put,
-            det=jnp.where(put, det[r], pool.det),
-            lane=jnp.where(put, lane[r], pool.lane),
-            warm=jnp.where(put, warm[r], pool.warm),
-            last_try=jnp.where(put, NEVER, pool.last_try),
-            head=pool.head + back[r].astype(jnp.int32),
-        )
-        tag = jnp.arange(2) == warm[r].astype(jnp.int32)
-        over = over + (tag & back[r] & ~free).astype(jnp.int32)
+    pool = pool.replace(
+        active=pool.active | new,
+        det=pick(det, pool.det),
+        lane=pick(lane, pool.lane),
+        warm=jnp.where(new, jnp.any(hit & warm[:, None], axis=0), pool.warm),
+        last_try=jnp.where(new, NEVER, pool.last_try),
+        head=pool.head + jnp.sum(put).astype(jnp.int32),
+    )
+    lost = put & taken
+    over = jnp.stack([jnp.sum(lost & ~warm), jnp.sum(lost & warm)]).astype(jnp.int32)
     return pool, over
 
 

@@ -35,6 +35,7 @@ class Robots:
     q_warm: jnp.ndarray  # bool [4, Q] booked product came in the warm-up
     q_det: jnp.ndarray  # int32 [4, Q] booked product's detection tick
     q_lane: jnp.ndarray  # int32 [4, Q] booked product's lane
+    q_made: jnp.ndarray  # int32 [4, Q] tick the booking was planned
     q_head: jnp.ndarray  # int32 [4] next booking to execute
     q_tail: jnp.ndarray  # int32 [4] bookings made
     hand: jnp.ndarray  # bool [4] holding a product
@@ -42,6 +43,7 @@ class Robots:
     hand_box: jnp.ndarray  # int32 [4] its box number
     hand_warm: jnp.ndarray  # bool [4]
     hand_deadline: jnp.ndarray  # int32 [4] last instant it may be held to
+    hand_made: jnp.ndarray  # int32 [4] tick its current place was planned
     pending: jnp.ndarray  # bool [4] invalidated place waiting for its re-plan
 
 
@@ -58,6 +60,7 @@ def init(queue: int) -> Robots:
         q_warm=jnp.zeros((N_ROBOTS, queue), bool),
         q_det=zq,
         q_lane=zq,
+        q_made=zq,
         q_head=z,
         q_tail=z,
         hand=f,
@@ -65,6 +68,7 @@ def init(queue: int) -> Robots:
         hand_box=z,
         hand_warm=f,
         hand_deadline=z,
+        hand_made=z,
         pending=f,
     )
 
@@ -74,7 +78,7 @@ def window(params: EnvParams):
     return params.robot_x - params.place_half, params.robot_x + params.place_half
 
 
-def book(rb: Robots, onehot, pick, place, box, warm, det, lane) -> Robots:
+def book(rb: Robots, onehot, pick, place, box, warm, det, lane, made) -> Robots:
     """Append a booked cycle to the robot ``onehot`` (bool [4]; all False: none)."""
     q = rb.q_pick.shape[1]
     slot = onehot[:, None] & (jnp.arange(q)[None, :] == jnp.mod(rb.q_tail, q)[:, None])
@@ -87,6 +91,7 @@ def book(rb: Robots, onehot, pick, place, box, warm, det, lane) -> Robots:
         q_warm=jnp.where(slot, warm, rb.q_warm),
         q_det=jnp.where(slot, det, rb.q_det),
         q_lane=jnp.where(slot, lane, rb.q_lane),
+        q_made=jnp.where(slot, made, rb.q_made),
         q_tail=rb.q_tail + onehot.astype(jnp.int32),
     )
 
@@ -130,20 +135,26 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
         hand_box=jnp.where(take, box, rb.hand_box),
         hand_warm=jnp.where(take, warm, rb.hand_warm),
         hand_deadline=jnp.where(take, place + tk.hold, rb.hand_deadline),
+        hand_made=jnp.where(take, _head(rb, rb.q_made), rb.hand_made),
         q_head=rb.q_head + due.astype(jnp.int32),
     )
     return rb2, boxes, (bounce, _head(rb, rb.q_det), _head(rb, rb.q_lane), warm)
 
 
-def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams):
+def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Ticks):
     """Execute the places due at ``tick``, robots in order (bottoms first).
 
     Returns:
-        (robots, boxes, packed, invalidated): int32 [2] counts by tag.
+        (robots, boxes, packed, invalidated, committed): int32 [2] counts by tag;
+        ``committed`` counts invalidated places that were planned for an instant up
+        to their creation + gamma + delta (the planned delay's guarantee: zero with
+        jitter off).
     """
+    horizon = tk.delay_steps * params.cfg.ticks_per_step
     lo, hi = window(params)
     packed = jnp.zeros((2,), jnp.int32)
     invalid = jnp.zeros((2,), jnp.int32)
+    committed = jnp.zeros((2,), jnp.int32)
     hand, pending = rb.hand, rb.pending
     for r in range(N_ROBOTS):
         layer = params.robot_layer[r]
@@ -159,10 +170,12 @@ def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams):
         tag = jnp.arange(2) == rb.hand_warm[r].astype(jnp.int32)
         packed = packed + (tag & ok).astype(jnp.int32)
         invalid = invalid + (tag & bad).astype(jnp.int32)
+        in_horizon = rb.hand_place[r] <= rb.hand_made[r] + horizon
+        committed = committed + (tag & bad & in_horizon).astype(jnp.int32)
         me = jnp.arange(N_ROBOTS) == r
         hand = hand & ~(me & ok)
         pending = pending | (me & bad)
-    return rb.replace(hand=hand, pending=pending), boxes, packed, invalid
+    return rb.replace(hand=hand, pending=pending), boxes, packed, invalid, committed
 
 
 def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, tk: Ticks):
@@ -207,6 +220,7 @@ def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, 
     rb = rb.replace(
         hand_place=jnp.where(fix, when, rb.hand_place),
         hand_box=jnp.where(fix, box, rb.hand_box),
+        hand_made=jnp.where(fix, tick, rb.hand_made),
         free=jnp.where(fix, jnp.maximum(rb.free, when), rb.free),
         hand=rb.hand & ~drop,
         pending=rb.pending & ~onehot_r,

@@ -30,6 +30,7 @@ class InflowState:
 
     seed: jnp.ndarray  # uint32 [] hash seed of this episode
     next_tick: jnp.ndarray  # int32 [2] next arrival tick per lane (generated modes)
+    frac: jnp.ndarray  # float32 [2] fraction of a tick carried to the next gap (no bias)
     count: jnp.ndarray  # int32 [2] products detected per lane since t = 0 (trace pointer)
     warm_count: jnp.ndarray  # int32 [2] products detected in the warm-up
     backlog: jnp.ndarray  # float32 [2] products held back by a stoppage, to catch up
@@ -95,6 +96,7 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
     state = InflowState(
         seed=jax.random.bits(jax.random.fold_in(key, 7), (), jnp.uint32),
         next_tick=jnp.full((2,), -_BIG_TICK, jnp.int32),
+        frac=jnp.zeros((2,), jnp.float32),
         count=jnp.zeros((2,), jnp.int32),
         warm_count=jnp.zeros((2,), jnp.int32),
         backlog=jnp.zeros((2,), jnp.float32),
@@ -132,7 +134,13 @@ def update_rate(state: InflowState, tick, params: EnvParams) -> InflowState:
 
 
 def _gap_ticks(state: InflowState, tick, params: EnvParams):
-    """Interarrival gap after an arrival at ``tick`` in each lane (int32 [2] ticks)."""
+    """Interarrival gap after an arrival at ``tick`` in each lane.
+
+    Returns:
+        (ticks, frac, used): int32 [2] whole ticks, float32 [2] the fraction carried
+        to the next gap (so quantising to ticks adds no bias), float32 [2] backlog
+        caught up.
+    """
     dt, h = params.cfg.dt, params.product_headway_s
     warm = tick < 0
     rate = jnp.where(warm, state.warm_rate, state.rate)
@@ -150,7 +158,9 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
     gap = jnp.where(catch_up, h * (1.0 + 0.15 * u), gap)
     gap = jnp.maximum(gap, h)
     used = jnp.where(catch_up, jnp.maximum(1.0 - rate * gap, 0.0), 0.0)
-    return jnp.maximum(jnp.ceil(gap / dt - 1e-4).astype(jnp.int32), 1), used
+    exact = gap / dt + state.frac
+    whole = jnp.maximum(jnp.floor(exact), 1.0)
+    return whole.astype(jnp.int32), exact - whole, used
 
 
 def arrivals(state: InflowState, tick, params: EnvParams):
@@ -174,12 +184,14 @@ def arrivals(state: InflowState, tick, params: EnvParams):
     head = jnp.take_along_axis(sp.trace_ticks, lane_idx[:, None], axis=1)[:, 0]
     trace_arrive = (head <= tick) & (state.count < sp.trace_len)
     arrive = jnp.where(warm | ~sp.use_trace, gen_arrive, trace_arrive)
-    gap, used = _gap_ticks(state, tick, params)
+    gap, frac, used = _gap_ticks(state, tick, params)
     next_tick = jnp.where(gen_arrive, tick + gap, state.next_tick)
+    frac = jnp.where(gen_arrive, frac, state.frac)
     backlog = state.backlog + jnp.where(stopped, state.rate * params.cfg.dt, 0.0)
     backlog = jnp.where(gen_arrive, jnp.maximum(backlog - used, 0.0), backlog)
     new = state.replace(
         next_tick=next_tick,
+        frac=frac,
         backlog=backlog,
         count=state.count + (arrive & ~warm),
         warm_count=state.warm_count + (arrive & warm),

@@ -88,7 +88,7 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
     end = start + cycle_ticks(rb, seed, params, tk)[r]
     box_sel = onehot[r] & jnp.any(valid)
     box = jnp.sum(jnp.where(box_sel, boxes.index, 0))
-    rb = rbt.book(rb, chosen, pick[r], end, box, warm, det, lane)
+    rb = rbt.book(rb, chosen, pick[r], end, box, warm, det, lane, tick)
     boxes = bx.reserve(boxes, box_sel, params.robot_layer[r], end)
     pool = pool.replace(
         active=pool.active & ~(sel & jnp.any(valid)),

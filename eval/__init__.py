@@ -1,0 +1,1 @@
+"""Evaluation of controllers on recorded traces: runs, tables, plots, benchmarks."""

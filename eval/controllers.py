@@ -1,0 +1,86 @@
+"""Controller specifications of the command line: ``baseline``, ``constant[:V]``, ``rl[:PATH]``."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+
+from packline import controllers as pc
+from packline import env
+
+SHIPPED_POLICY = "ppo_default.msgpack"
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """A controller and the env options it runs with.
+
+    Attributes:
+        name: label in tables (``baseline``, ``constant:0.142``, ``rl:PATH``).
+        kind: ``baseline``, ``constant`` or ``rl``.
+        make: builds ``act(state, params) -> action`` for given env params.
+        delta_s: default planned delay (the baseline is part of the machine: 0).
+        env_overrides: env options the controller needs (a policy's training setup).
+    """
+
+    name: str
+    kind: str
+    make: Callable
+    delta_s: float
+    env_overrides: dict
+
+
+def shipped_policy_path() -> Path:
+    """The policy shipped with the package."""
+    return Path(str(resources.files("packline") / "data" / "policies" / SHIPPED_POLICY))
+
+
+def parse(spec: str) -> ControllerSpec:
+    """Parse ``baseline``, ``constant[:SPEED_M_PER_S]`` or ``rl[:PATH]``.
+
+    Raises:
+        ValueError: for an unknown controller, a bad speed or a missing policy file.
+    """
+    kind, _, arg = spec.partition(":")
+    if kind == "baseline" and not arg:
+        return ControllerSpec("baseline", "baseline", lambda p: pc.baseline(), 0.0, {})
+    if kind == "constant":
+        return _constant(arg)
+    if kind == "rl":
+        return _rl(Path(arg) if arg else shipped_policy_path())
+    raise ValueError(
+        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S] or rl[:PATH]"
+    )
+
+
+def _constant(arg: str) -> ControllerSpec:
+    if not arg:
+        return ControllerSpec(
+            "constant", "constant", lambda p: pc.constant(float(p.v_nominal)), 8.0, {}
+        )
+    try:
+        speed = float(arg)
+    except ValueError:
+        raise ValueError(f"constant speed {arg!r} is not a number (m/s)") from None
+    if not 0.0 <= speed <= 10.0 or speed != speed:
+        raise ValueError(f"constant speed {speed} m/s is out of range")
+    return ControllerSpec(f"constant:{speed:g}", "constant", lambda p: pc.constant(speed), 8.0, {})
+
+
+def _rl(path: Path) -> ControllerSpec:
+    from train.policy import load_policy  # jax-heavy; only when asked for
+
+    if not path.is_file():
+        raise ValueError(f"policy file {path} not found")
+    policy = load_policy(str(path))
+
+    def make(params):
+        def act(state, p):
+            return policy.act(env.observe(state, p))
+
+        return act
+
+    overrides = dict(policy.env_overrides)
+    return ControllerSpec(f"rl:{path}", "rl", make, float(overrides.get("delta_s", 8.0)), overrides)

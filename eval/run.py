@@ -1,0 +1,144 @@
+"""Replay recorded traces with a controller and print the paper's Table I.
+
+Usage:
+    python -m eval.run --controller {baseline | constant[:SPEED] | rl[:PATH]}
+        [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N]
+        [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
+
+Without ``--trace`` the seven validation traces shipped with the package are run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from eval import controllers as ec
+from eval import tables
+from eval.runs import make_runner, run_trace, trace_params
+from packline import traces as tr
+from packline.config import EnvConfig
+from packline.scenarios import TraceTickError
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__.split("\n")[1])
+    p.add_argument(
+        "--controller",
+        default="baseline",
+        help="baseline | constant[:SPEED_M_PER_S] | rl[:PATH] (default baseline)",
+    )
+    p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
+    p.add_argument("--gamma", type=float, default=None, help="control delay [s] (default 1)")
+    p.add_argument(
+        "--delta",
+        type=float,
+        default=None,
+        help="planned delay [s] (default: 0 for baseline, 8 otherwise)",
+    )
+    p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
+    p.add_argument("--no-obs-matching", action="store_true", help="plain observation")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per trace (median)")
+    p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
+    p.add_argument("--plot", metavar="DIR", help="write a speed/inflow PNG per scenario")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _load(paths):
+    """Traces from files (or the packaged validation set); exit 2 on a bad file."""
+    try:
+        if paths:
+            return [tr.load_trace(p) for p in paths]
+        return tr.load_validation_traces()
+    except tr.TraceError as err:
+        raise SystemExit(f"error: {err}") from None
+
+
+def _overrides(args, spec: ec.ControllerSpec) -> dict:
+    over = dict(spec.env_overrides)
+    over["delta_s"] = args.delta if args.delta is not None else over.get("delta_s", spec.delta_s)
+    if args.gamma is not None:
+        over["gamma_s"] = args.gamma
+    if args.no_obs_matching:
+        over["obs_matching"] = False
+    return over
+
+
+def evaluate(args) -> tuple[list[dict], dict, list]:
+    """Run every trace; return rows, summary and the logs."""
+    spec = ec.parse(args.controller)
+    traces = _load(args.trace)
+    over = _overrides(args, spec)
+    history = int(over.pop("history", EnvConfig.history))
+    cfg = EnvConfig(dt=args.dt, history=history)
+    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
+    capacity = max(512, -(-longest // 512) * 512)
+    log_len = max(int(t.duration_s) for t in traces)
+    runner = make_runner(spec.make, log_len)
+    rows, logs = [], []
+    bar = tqdm(traces, desc=spec.name, disable=args.no_progress, file=sys.stderr)
+    for trace in bar:
+        bar.set_postfix_str(trace.name)
+        try:
+            params = trace_params(trace, cfg, capacity, **over)
+        except (TraceTickError, ValueError) as err:
+            raise SystemExit(f"error: {err}") from None
+        res = run_trace(runner, params, trace, args.seed, args.repeats)
+        row = dict(
+            name=trace.name,
+            controller=spec.name,
+            gamma_s=float(params.gamma_s),
+            delta_s=float(params.delta_s),
+            dt_s=args.dt,
+            obs_matching=bool(params.obs_matching),
+            seed=args.seed,
+            duration_s=trace.duration_s,
+            **res.metrics,
+        )
+        row.update(tables.constraint_checks(row, float(params.a_max)))
+        row["constraints_met"] = all(
+            row[k] for k in ("performance_ok", "no_empty_boxes", "no_partial_boxes", "accel_ok")
+        )
+        if row["products_detected"] != len(trace):
+            raise SystemExit(
+                f"internal error: {trace.name} replayed {row['products_detected']} "
+                f"of {len(trace)} products"
+            )
+        rows.append(row)
+        logs.append(res.log)
+    return rows, tables.summarise(rows), logs
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        rows, summary, logs = evaluate(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    title = (
+        f"{rows[0]['controller']}  gamma={rows[0]['gamma_s']:g} s  delta={rows[0]['delta_s']:g} s"
+        f"  dt={args.dt:g} s  obs_matching={rows[0]['obs_matching']}"
+    )
+    print(tables.format_table(rows, summary, title))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"scenarios": rows, "summary": summary}, indent=2))
+    if args.plot:
+        from eval.plots import speed_plot
+
+        for row, log in zip(rows, logs):
+            speed_plot(
+                row["name"], {row["controller"]: log}, Path(args.plot) / f"{row['name']}.png"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

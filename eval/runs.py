@@ -1,0 +1,97 @@
+"""Run one controller on one scenario, jitted once for a set of traces.
+
+A run replays a trace in full (``duration_s`` control steps) from a warm line and
+returns the Table I metrics plus a per-second log for plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from packline import env
+from packline import metrics as mt
+from packline import scenarios as sc
+from packline.config import EnvConfig
+
+
+@dataclasses.dataclass
+class RunResult:
+    """Metrics (Python numbers) and the per-second log (numpy arrays)."""
+
+    metrics: dict
+    log: dict
+
+
+LOG_KEYS = ("command", "speed", "inflow0", "inflow1", "lost", "partial", "empty")
+
+
+def _episode(params, act, n_steps, key, log_len: int):
+    """Reset, then ``n_steps`` control steps (dynamic); log per step."""
+    state = env.reset(key, params)
+    logs = {k: jnp.zeros((log_len,), jnp.float32) for k in LOG_KEYS}
+
+    def body(k, carry):
+        state, logs = carry
+        action = act(state, params)
+        state, _, _, _, _, info = env.step(state, action, params)
+        c = state.counters
+        row = dict(
+            command=env.speed_of_action(jnp.clip(action, -1, 1), params),
+            speed=state.v,
+            inflow0=state.buckets[-1, 0].astype(jnp.float32),
+            inflow1=state.buckets[-1, 1].astype(jnp.float32),
+            lost=mt.lost(c)[0].astype(jnp.float32),
+            partial=c.boxes_out[2, 0].astype(jnp.float32),
+            empty=c.boxes_out[1, 0].astype(jnp.float32),
+        )
+        logs = {n: logs[n].at[k].set(row[n]) for n in LOG_KEYS}
+        return state, logs
+
+    state, logs = jax.lax.fori_loop(0, n_steps, body, (state, logs))
+    return mt.summary(state.counters), logs
+
+
+def make_runner(act_factory, log_len: int):
+    """A jitted ``run(params, n_steps, key) -> (summary, logs)`` for one controller."""
+
+    @jax.jit
+    def run(params, n_steps, key):
+        return _episode(params, act_factory(params), n_steps, key, log_len)
+
+    return run
+
+
+def trace_params(trace, cfg: EnvConfig, capacity: int, **overrides):
+    """Env params replaying ``trace`` (a :class:`packline.traces.Trace`)."""
+    scen, cfg = sc.trace_scenario(trace.times_s, trace.lanes, cfg, trace.name, capacity)
+    return env.make_params(cfg, scen, **overrides)
+
+
+def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
+    """Run one trace ``repeats`` times (first compiles); metrics and median time."""
+    n = int(trace.duration_s)
+    key = jax.random.PRNGKey(seed)
+    times = []
+    for _ in range(max(repeats, 1) + 1):
+        t0 = time.perf_counter()
+        summary, logs = runner(params, n, key)
+        jax.block_until_ready(summary)
+        times.append(time.perf_counter() - t0)
+    metrics = {k: _py(v) for k, v in summary.items()}
+    metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n
+    log = {k: np.asarray(v)[:n] for k, v in logs.items()}
+    return RunResult(metrics, log)
+
+
+def _py(v):
+    v = np.asarray(v)
+    if v.dtype.kind in "iub":
+        return int(v)
+    f = float(v)
+    return None if f != f else f

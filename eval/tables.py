@@ -1,0 +1,102 @@
+"""The paper's Table I: per scenario and mean (std), constraint checks, JSON summary."""
+
+from __future__ import annotations
+
+import math
+import statistics
+
+PERF_MIN = 99.8
+
+# (field, label, format) of the printed table.
+COLUMNS = (
+    ("performance_pct", "perf %", "{:.2f}"),
+    ("quality_pct", "qual %", "{:.2f}"),
+    ("products_lost", "lost", "{:d}"),
+    ("lost_empty_boxes", "empty", "{:d}"),
+    ("lost_partial_boxes", "partial", "{:d}"),
+    ("mean_abs_accel", "mean|a|e-3", "{:.2f}"),
+    ("max_abs_accel", "max|a|", "{:.3f}"),
+    ("accel_violations", "a>amax", "{:d}"),
+    ("places_invalidated", "inval", "{:d}"),
+    ("products_replanned", "replan", "{:d}"),
+    ("ms_per_sim_s", "ms/s", "{:.2f}"),
+)
+
+
+def constraint_checks(m: dict, a_max: float) -> dict:
+    """The four constraints of the paper for one scenario."""
+    perf = m.get("performance_pct")
+    return dict(
+        performance_ok=perf is not None and perf >= PERF_MIN,
+        no_empty_boxes=m["lost_empty_boxes"] == 0,
+        no_partial_boxes=m["lost_partial_boxes"] == 0,
+        accel_ok=m["max_abs_accel"] <= a_max + 1e-9,
+    )
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Mean and std of every numeric field; totals and the overall verdict."""
+    out = {}
+    for key, value in rows[0].items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) and value is not None:
+            continue
+        vals = [r[key] for r in rows if isinstance(r.get(key), (int, float))]
+        if not vals:
+            out[key] = {"mean": None, "std": None}
+            continue
+        std = statistics.pstdev(vals) if len(vals) > 1 else 0.0
+        out[key] = {"mean": statistics.fmean(vals), "std": std}
+    out["products_lost_total"] = sum(r["products_lost"] for r in rows)
+    out["all_constraints_met"] = all(r["constraints_met"] for r in rows)
+    for check in ("performance_ok", "no_empty_boxes", "no_partial_boxes", "accel_ok"):
+        out[f"{check}_count"] = sum(bool(r[check]) for r in rows)
+    out["scenarios"] = len(rows)
+    return out
+
+
+def _cell(value, fmt: str, key: str) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    if key == "mean_abs_accel":
+        value = 1000.0 * value
+    if fmt == "{:d}":
+        return str(int(value))
+    return fmt.format(value)
+
+
+def format_table(rows: list[dict], summary: dict, title: str) -> str:
+    """A plain-text Table I: one row per scenario, then mean (std), then checks."""
+    head = ["scenario", *[c[1] for c in COLUMNS], "constraints"]
+    lines = [[r["name"], *[_cell(r[k], f, k) for k, _, f in COLUMNS], _verdict(r)] for r in rows]
+    mean = ["mean (std)"]
+    for k, _, f in COLUMNS:
+        s = summary[k]
+        scale = 1000.0 if k == "mean_abs_accel" else 1.0
+        if s["mean"] is None:
+            mean.append("n/a")
+        else:
+            mean.append(f"{s['mean'] * scale:.2f} ({s['std'] * scale:.2f})")
+    n = summary["scenarios"]
+    mean.append("all met" if summary["all_constraints_met"] else "violated")
+    lines.append(mean)
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt = "  ".join("{:>%d}" % w for w in widths)
+    out = [title, fmt.format(*head), *[fmt.format(*ln) for ln in lines]]
+    out.append(
+        f"constraints met on {n} scenarios: performance >= {PERF_MIN}% "
+        f"{summary['performance_ok_count']}/{n}, no empty box {summary['no_empty_boxes_count']}/{n}, "
+        f"no partly filled box {summary['no_partial_boxes_count']}/{n}, "
+        f"max |a_B| <= a_B,max {summary['accel_ok_count']}/{n}; "
+        f"lost products in total {summary['products_lost_total']}"
+    )
+    return "\n".join(out)
+
+
+def _verdict(r: dict) -> str:
+    marks = [
+        ("P", r["performance_ok"]),
+        ("E", r["no_empty_boxes"]),
+        ("F", r["no_partial_boxes"]),
+        ("A", r["accel_ok"]),
+    ]
+    return "".join(m if ok else "x" for m, ok in marks)

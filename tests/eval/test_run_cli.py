@@ -1,0 +1,121 @@
+"""The evaluation command: refusals, JSON output, controller options."""
+
+import json
+
+import pytest
+
+from eval import controllers as ec
+from eval import run as er
+
+
+def _write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "body, needle",
+    [
+        ("time_s,lane\n0.1,0\nabc,1\n", "line 3"),
+        ("time_s,lane\n0.1,0\n0.05,1\n", "line 3"),
+        ("time_s\n0.1\n", "lane"),
+        ("time_s,lane\n0.1,2\n", "line 2"),
+        ("time_s,lane\n", "no"),
+        ("time_s,lane\n-1.0,0\n", "line 2"),
+        ("time_s,lane\nnan,0\n", "line 2"),
+    ],
+)
+def test_bad_trace_is_refused_with_file_row_and_column(tmp_path, capsys, body, needle):
+    path = _write(tmp_path / "bad.csv", body)
+    with pytest.raises(SystemExit) as exc:
+        er.main(["--controller", "constant", "--trace", path, "--no-progress", "--repeats", "0"])
+    assert exc.value.code not in (0, None)
+    msg = str(exc.value.code)
+    assert "bad.csv" in msg and needle in msg
+
+
+def test_two_products_in_one_tick_are_refused(tmp_path):
+    path = _write(tmp_path / "dense.csv", "time_s,lane\n0.100,0\n0.110,0\n")
+    with pytest.raises(SystemExit) as exc:
+        er.main(["--trace", path, "--no-progress", "--repeats", "0"])
+    assert "dense.csv" in str(exc.value.code) and "smaller --dt" in str(exc.value.code)
+
+
+def test_controller_specs():
+    assert ec.parse("baseline").delta_s == 0.0
+    assert ec.parse("constant").kind == "constant"
+    assert ec.parse("constant:0.15").name == "constant:0.15"
+    with pytest.raises(ValueError, match="not a number"):
+        ec.parse("constant:fast")
+    with pytest.raises(ValueError, match="unknown controller"):
+        ec.parse("pid")
+    with pytest.raises(ValueError, match="not found"):
+        ec.parse("rl:/no/such/policy.msgpack")
+
+
+def test_json_output(tmp_path, capsys):
+    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(240))
+    trace = _write(tmp_path / "short.csv", "time_s,lane\n" + times + "\n")
+    out = tmp_path / "res.json"
+    code = er.main(
+        [
+            "--controller",
+            "constant:0.14",
+            "--trace",
+            trace,
+            "--json",
+            str(out),
+            "--no-progress",
+            "--repeats",
+            "1",
+            "--plot",
+            str(tmp_path / "plots"),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "short" in printed and "mean (std)" in printed
+    data = json.loads(out.read_text())
+    row = data["scenarios"][0]
+    for key in (
+        "name",
+        "controller",
+        "gamma_s",
+        "delta_s",
+        "dt_s",
+        "obs_matching",
+        "seed",
+        "duration_s",
+        "products_detected",
+        "products_packed",
+        "products_lost",
+        "products_in_machine",
+        "products_rejected",
+        "products_replanned",
+        "places_invalidated",
+        "performance_pct",
+        "quality_pct",
+        "boxes_entered",
+        "boxes_out",
+        "boxes_in_machine",
+        "full_boxes_out",
+        "lost_empty_boxes",
+        "lost_partial_boxes",
+        "mean_abs_accel",
+        "max_abs_accel",
+        "accel_violations",
+        "overflow_count",
+        "actions_clipped",
+        "actions_nonfinite",
+        "ms_per_sim_s",
+    ):
+        assert key in row, key
+    assert row["name"] == "short" and row["products_detected"] == 240
+    assert row["duration_s"] == 120.0
+    assert row["products_detected"] == (
+        row["products_packed"] + row["products_lost"] + row["products_in_machine"]
+    )
+    summary = data["summary"]
+    assert summary["products_lost"]["mean"] == row["products_lost"]
+    assert "products_lost_total" in summary and "all_constraints_met" in summary
+    assert (tmp_path / "plots" / "short.png").stat().st_size > 1000

@@ -1,0 +1,86 @@
+"""Shared jitted runners for the simulator tests (compiled once per shape)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from packline import controllers, env
+from packline import metrics as mt
+from packline import scenarios as sc
+from packline.config import EnvConfig
+
+
+def constant_act(speed):
+    def act(state, params, k):
+        return env.action_of_speed(speed, params)
+
+    return act
+
+
+@functools.partial(jax.jit, static_argnames=("kind", "n"))
+def run(params, key, kind: str, n: int, speed=0.142):
+    """Reset and run ``n`` control steps; returns the final state.
+
+    kind: "constant" (``speed`` m/s), "baseline", or "random" (uniform actions in
+    [-1, 1] changing every step, from ``key``).
+    """
+    k_reset, k_act = jax.random.split(key)
+    state = env.reset(k_reset, params)
+    base = controllers.baseline()
+
+    def body(s, k):
+        if kind == "constant":
+            a = env.action_of_speed(speed, params)
+        elif kind == "baseline":
+            a = base(s, params)
+        else:
+            a = jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0)
+        s, *_ = env.step(s, a, params)
+        return s, None
+
+    state, _ = jax.lax.scan(body, state, jnp.arange(n))
+    return state
+
+
+def summary(state) -> dict:
+    out = {}
+    for k, v in mt.summary(state.counters).items():
+        v = np.asarray(v)
+        out[k] = int(v) if v.dtype.kind in "iu" else float(v)
+    return out
+
+
+def trace_params(times, lanes, cfg: EnvConfig | None = None, capacity: int = 2048, **over):
+    """Params replaying (times, lanes) exactly."""
+    scen, cfg = sc.trace_scenario(times, lanes, cfg or EnvConfig(), "test", capacity)
+    return env.make_params(cfg, scen, **over)
+
+
+def synthetic_trace(rates_per_min, seconds, seed=0, jitter=0.03):
+    """Times and lanes of a piecewise-steady two-lane inflow.
+
+    Args:
+        rates_per_min: list of (duration_s, rate per lane per minute).
+    """
+    rng = np.random.default_rng(seed)
+    times, lanes = [], []
+    for lane in (0, 1):
+        t = rng.uniform(0, 0.4)
+        start = 0.0
+        for dur, rate in rates_per_min:
+            end = start + dur
+            while t < end:
+                times.append(t)
+                lanes.append(lane)
+                gap = 60.0 / rate * (1.0 + jitter * rng.standard_normal())
+                t += max(gap, 0.34)
+            start = end
+    order = np.argsort(times, kind="stable")
+    times = np.round(np.asarray(times)[order], 3)
+    lanes = np.asarray(lanes)[order]
+    keep = times < seconds
+    return times[keep], lanes[keep]

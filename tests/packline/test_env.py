@@ -1,0 +1,123 @@
+"""The env API: jit equals eager, vmap equals a loop, no retracing, determinism."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from packline import env
+from packline.config import EnvConfig
+
+CFG = EnvConfig(warmup_s=10.0, history=5)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return env.make_params(CFG)
+
+
+def _steps(state, actions, params, step_fn):
+    out = []
+    for a in actions:
+        state, obs, r, term, trunc, info = step_fn(state, a, params)
+        out.append((obs, r, term, trunc))
+    return state, out
+
+
+def test_jit_equals_eager(params):
+    key = jax.random.PRNGKey(0)
+    actions = [jnp.float32(a) for a in (-0.1, 0.3, -0.5)]
+    s_eager = env.reset(key, params)
+    s_jit = jax.jit(env.reset)(key, params)
+    chex.assert_trees_all_close(s_eager, s_jit)
+    s_eager, out_e = _steps(s_eager, actions, params, env.step)
+    s_jit, out_j = _steps(s_jit, actions, params, jax.jit(env.step))
+    chex.assert_trees_all_close(s_eager, s_jit)
+    chex.assert_trees_all_close(out_e, out_j)
+
+
+def test_vmap_equals_loop(params):
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    actions = jnp.array([-0.2, 0.0, 0.4])
+    reset_v = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
+    step_v = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None)))
+    batched = step_v(reset_v(keys, params), actions, params)
+    reset_j, step_j = jax.jit(env.reset), jax.jit(env.step)
+    for i in range(3):
+        single = step_j(reset_j(keys[i], params), actions[i], params)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], batched), single)
+
+
+def test_no_retracing(params):
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(state, action, p):
+        return env.step(state, action, p)
+
+    state = jax.jit(env.reset)(jax.random.PRNGKey(2), params)
+    for a in (0.1, -0.3, 0.7, 0.0):
+        state = step(state, jnp.float32(a), params)[0]
+    chex.clear_trace_counter()
+
+
+def test_determinism_and_keys(params):
+    reset = jax.jit(env.reset)
+    a = reset(jax.random.PRNGKey(3), params)
+    b = reset(jax.random.PRNGKey(3), params)
+    c = reset(jax.random.PRNGKey(4), params)
+    chex.assert_trees_all_equal(a, b)
+    assert not np.array_equal(np.asarray(a.products.det), np.asarray(c.products.det))
+    assert not np.array_equal(np.asarray(a.inflow.base), np.asarray(c.inflow.base))
+
+
+def test_leaves_finite_and_integer_time(params):
+    state = jax.jit(env.reset)(jax.random.PRNGKey(5), params)
+    step = jax.jit(env.step)
+    for a in (1.0, -1.0, 0.2):
+        state, obs, r, term, trunc, info = step(state, jnp.float32(a), params)
+    for leaf in jax.tree.leaves(state):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert bool(jnp.all(jnp.isfinite(obs))) and obs.shape == (env.obs_dim(params),)
+    assert state.step.dtype == jnp.int32 and int(state.step) == 3
+    assert state.products.det.dtype == jnp.int32
+    assert not bool(term) and not bool(trunc)
+
+
+def test_truncation_at_episode_end():
+    p = env.make_params(CFG, episode_s=3.0)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
+    step = jax.jit(env.step)
+    flags = []
+    for _ in range(3):
+        state, _, _, term, trunc, _ = step(state, jnp.float32(0.0), p)
+        flags.append((bool(term), bool(trunc)))
+    assert flags == [(False, False), (False, False), (False, True)]
+
+
+def test_action_handling(params):
+    state = jax.jit(env.reset)(jax.random.PRNGKey(6), params)
+    step = jax.jit(env.step)
+    s1, *_ = step(state, jnp.float32(jnp.nan), params)
+    assert int(s1.counters.actions_nonfinite) == 1 and int(s1.counters.actions_clipped) == 0
+    held = env.delays.latest(s1.commands, s1.step - 1 + 9)
+    prev = env.delays.latest(state.commands, state.step - 1 + 9)
+    assert float(held) == pytest.approx(float(prev))  # previous command held
+    s2, *_ = step(s1, jnp.float32(3.0), params)
+    assert int(s2.counters.actions_clipped) == 1
+    newest = env.delays.latest(s2.commands, s2.step - 1 + 9)
+    assert float(newest) == pytest.approx(float(params.v_max))
+    s3, *_ = step(s2, jnp.float32(-jnp.inf), params)
+    assert int(s3.counters.actions_nonfinite) == 2
+
+
+def test_bad_params_refused():
+    with pytest.raises(ValueError, match="gamma \\+ delta"):
+        env.make_params(delta_s=0.5)
+    with pytest.raises(ValueError, match="unknown machine parameter"):
+        env.make_params(belt_colour=1.0)
+    with pytest.raises(ValueError, match="max_delay_steps"):
+        env.make_params(delta_s=20.0)
+    with pytest.raises(ValueError, match="whole multiple"):
+        EnvConfig(dt=0.03)

@@ -1,0 +1,110 @@
+"""Hand-built scenarios with known outcomes, delays, and the tick's resolution."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from packline import env
+from packline.config import EnvConfig, matched_speed
+from packline.traces import load_validation_traces
+from tests.packline.helpers import run, summary, synthetic_trace, trace_params
+
+DIP = [(150.0, 127.5), (60.0, 105.0), (90.0, 127.5), (40.0, 100.0), (160.0, 127.5)]
+
+
+@pytest.fixture(scope="module")
+def dip():
+    return synthetic_trace(DIP, 500.0, seed=1)
+
+
+def test_inflow_dip_constant_speed_lets_unfilled_boxes_out(dip):
+    p = trace_params(*dip)
+    v = 0.998 * float(matched_speed(2 * 127.5 / 60.0, p))
+    m = summary(run(p, jax.random.PRNGKey(0), "constant", 500, v))
+    assert m["products_detected"] == len(dip[0])
+    assert m["lost_partial_boxes"] + m["lost_empty_boxes"] >= 3
+
+
+def test_inflow_dip_baseline_fills_boxes_but_loses_products_and_brakes(dip):
+    p = trace_params(*dip, delta_s=0.0)
+    m = summary(run(p, jax.random.PRNGKey(0), "baseline", 500))
+    assert m["lost_partial_boxes"] <= 1 and m["lost_empty_boxes"] == 0
+    assert m["products_lost"] > 0
+    assert m["max_abs_accel"] > float(p.a_max)
+
+
+def test_speed_changes_without_planned_delay_invalidate_places():
+    p = env.make_params(delta_s=0.0)
+    m = summary(run(p, jax.random.PRNGKey(1), "random", 200))
+    assert m["places_invalidated"] > 0
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_planned_delay_keeps_committed_plans_valid(seed):
+    """Jitter off, default delta: no place planned up to creation + gamma + delta fails."""
+    p = env.make_params()
+    final = run(p, jax.random.PRNGKey(seed), "random", 300)
+    m = summary(final)
+    assert int(final.counters.invalidated_committed.sum()) == 0
+    assert m["products_packed"] > 1000
+
+
+def test_jitter_on_can_invalidate_committed_plans():
+    """The counter above is able to fail: cycle jitter breaks the guarantee."""
+    p = env.make_params(cycle_cv=0.3)
+    final = run(p, jax.random.PRNGKey(4), "random", 300)
+    assert int(final.counters.invalidated.sum()) > 0
+
+
+@pytest.mark.parametrize("index", [0, 4])
+def test_halving_the_tick(index):
+    """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1."""
+    trace = load_validation_traces()[index]
+    n = int(trace.duration_s)
+    out = {}
+    for dt in (0.05, 0.025):
+        for kind, delta in (("constant", 8.0), ("baseline", 0.0)):
+            p = trace_params(trace.times_s, trace.lanes, EnvConfig(dt=dt), delta_s=delta)
+            out[dt, kind] = summary(run(p, jax.random.PRNGKey(0), kind, n, float(p.v_nominal)))
+    for kind in ("constant", "baseline"):
+        a, b = out[0.05, kind], out[0.025, kind]
+        assert a["products_detected"] == b["products_detected"] == len(trace)
+        tol = max(2, 0.1 * max(a["products_lost"], b["products_lost"]))
+        assert abs(a["products_lost"] - b["products_lost"]) <= tol, (kind, a, b)
+        assert abs(a["boxes_out"] - b["boxes_out"]) <= 1, kind
+
+
+def test_matched_observation_ignores_later_arrivals():
+    """Two runs differing only in arrivals after k observe the same line at k."""
+    times, lanes = synthetic_trace([(200.0, 127.5)], 200.0, seed=3)
+    cut = 90.0
+    keep = times < cut
+    other_t = np.concatenate([times[keep], cut + 0.5 + np.arange(40) * 0.4])
+    other_l = np.concatenate([lanes[keep], np.arange(40) % 2])
+    obs = []
+    for t, ln in ((times, lanes), (other_t, other_l)):
+        for matching in (True, False):
+            p = trace_params(t, ln, obs_matching=matching)
+            state = run(p, jax.random.PRNGKey(0), "constant", int(cut), float(p.v_nominal))
+            obs.append(np.asarray(env.observe(state, p)))
+    np.testing.assert_array_equal(obs[0], obs[2])
+    np.testing.assert_array_equal(obs[1], obs[3])
+    assert not np.array_equal(obs[0], obs[1])  # matching changes what is seen
+    for o in obs:
+        assert np.all(o >= -1.0 - 1e-6) and np.all(o <= 1.0 + 1e-6)
+
+
+def test_matched_observation_sees_the_future_line():
+    """The matched frame is the plain frame of gamma + delta later, when nothing arrives."""
+    times, lanes = synthetic_trace([(120.0, 127.5)], 100.0, seed=4)
+    p_m = trace_params(times, lanes)
+    p_p = trace_params(times, lanes, obs_matching=False)
+    k = 105  # no arrivals after 100 s: the prediction is exact
+    m = run(p_m, jax.random.PRNGKey(0), "constant", k, 0.14)
+    later = run(p_p, jax.random.PRNGKey(0), "constant", k + 9, 0.14)
+    fm = np.asarray(m.history[-1])
+    fp = np.asarray(later.history[-1])
+    # inflow (2, 3) and speeds differ by definition; products (5, 6, 8, 9) match
+    np.testing.assert_allclose(fm[[5, 6, 8, 9]], fp[[5, 6, 8, 9]], atol=1e-5)
+    assert jnp.isfinite(jnp.asarray(fm)).all()

@@ -1,0 +1,284 @@
+"""The PPO trainer on the toy env: determinism, one compilation, files, resume, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import toy_env
+from flax import serialization
+
+from train import checkpoint, ppo
+from train.config import PPOConfig, add_config_args, config_from_args
+from train.evaluate import constant_action, evaluate
+from train.logger import read_metrics
+from train.policy import load_policy, make_policy, save_policy
+
+TINY = PPOConfig(
+    history=4,
+    episode_s=16,
+    num_envs=4,
+    rollout_len=8,
+    num_minibatches=2,
+    update_epochs=2,
+    total_env_steps=6 * 32,
+    hidden_sizes=(8, 8),
+    lr=1e-3,
+    checkpoint_every=3,
+    log_every=1,
+    seed=3,
+)
+WALL = ("wall_s", "steps_per_s")
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in WALL} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run_a"))
+    return ppo.train(TINY, env=toy_env, out_dir=out, progress=False, tensorboard=False)
+
+
+def test_same_seed_same_metrics(run_a):
+    again = ppo.train(TINY, env=toy_env, save=False, progress=False)
+    assert len(run_a.rows) == TINY.num_updates == 6
+    np.testing.assert_equal(_strip(again.rows), _strip(run_a.rows))
+    assert any(r["episodes"] > 0 for r in run_a.rows)  # truncations happened
+    other = ppo.train(TINY.replace(seed=4), env=toy_env, save=False, progress=False)
+    assert _strip(other.rows) != _strip(run_a.rows)
+
+
+def test_update_step_compiled_once(run_a):
+    assert ppo.trace_count(toy_env, TINY) == 1
+    params = toy_env.make_params(**TINY.env_kwargs)
+    state = run_a.state
+    for _ in range(3):
+        state, _ = ppo.update_step(state, params, env=toy_env, config=TINY)
+    assert ppo.trace_count(toy_env, TINY) == 1
+    assert int(state.update) == 9 and int(state.env_steps) == 9 * TINY.batch_size
+
+
+def test_checkpoint_roundtrip_identical(run_a, tmp_path):
+    path = checkpoint.save_checkpoint(str(tmp_path), run_a.state, {"config": TINY.to_dict()}, 6)
+    meta, leaves = checkpoint.read_checkpoint(str(tmp_path))
+    assert meta["update"] == 6 and PPOConfig.from_dict(meta["config"]) == TINY
+    params = toy_env.make_params(**TINY.env_kwargs)
+    template = jax.eval_shape(lambda: ppo.init_train_state(TINY, toy_env, params))
+    restored = checkpoint.restore_into(template, leaves)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restored, run_a.state)
+    assert checkpoint.latest_checkpoint(str(tmp_path)) == path
+
+
+def test_policy_roundtrip_identical_actions(run_a, tmp_path):
+    state = run_a.state
+    path = save_policy(str(tmp_path / "p.msgpack"), state.params, state.norm, TINY)
+    assert os.path.getsize(path) < 50_000
+    pol = load_policy(path)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, pol.params, state.params)
+    assert pol.env_overrides == {"gamma_s": 1.0, "delta_s": 8.0, "obs_matching": True, "history": 4}
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (32, pol.obs_dim))
+    a = jax.jit(jax.vmap(pol.act))(obs)
+    assert a.dtype == jnp.float32 and a.shape == (32,)
+    assert float(jnp.max(jnp.abs(a))) <= 1.0
+    a1 = jax.jit(pol.act)(obs[0])
+    assert a1.shape == () and a1.dtype == jnp.float32
+    direct = make_policy(state.params, state.norm, TINY)
+    np.testing.assert_array_equal(jax.jit(jax.vmap(direct.act))(obs), a)
+    pol2 = load_policy(os.path.join(run_a.out_dir, "policy.msgpack"))
+    np.testing.assert_array_equal(jax.jit(jax.vmap(pol2.act))(obs), a)
+
+
+def test_resume_continues_from_saved_step(run_a, tmp_path):
+    out = str(tmp_path / "run_b")
+    first = ppo.train(
+        TINY, env=toy_env, out_dir=out, progress=False, stop_at_update=3, tensorboard=False
+    )
+    assert [int(r["update"]) for r in first.rows] == [1, 2, 3]
+    resumed = ppo.train(resume=out, progress=False, tensorboard=False)  # env from the file
+    assert [int(r["update"]) for r in resumed.rows] == [4, 5, 6]
+    assert int(resumed.state.env_steps) == 6 * TINY.batch_size
+    np.testing.assert_equal(_strip(read_metrics(out)), _strip(read_metrics(run_a.out_dir)))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, resumed.state.params, run_a.state.params)
+
+
+def _rewrite(path, change):
+    with open(path, "rb") as f:
+        payload = serialization.msgpack_restore(f.read())
+    change(payload)
+    with open(path, "wb") as f:
+        f.write(serialization.msgpack_serialize(payload))
+
+
+def test_bad_files_are_refused(run_a, tmp_path):
+    ckpt = checkpoint.latest_checkpoint(run_a.out_dir)
+    pol = os.path.join(run_a.out_dir, "policy.msgpack")
+    garbage = tmp_path / "garbage.msgpack"
+    garbage.write_bytes(b"\x00not msgpack at all\xff" * 10)
+    with pytest.raises(ValueError):
+        load_policy(str(garbage))
+    with pytest.raises(ValueError):
+        checkpoint.read_checkpoint(str(garbage))
+    cut = tmp_path / "cut.msgpack"
+    cut.write_bytes(open(ckpt, "rb").read()[:500])
+    with pytest.raises(ValueError):
+        checkpoint.read_checkpoint(str(cut))
+    with pytest.raises(ValueError, match="not a packline.train.checkpoint"):
+        checkpoint.read_checkpoint(pol)
+    bad_version = str(tmp_path / "v99.msgpack")
+    open(bad_version, "wb").write(open(pol, "rb").read())
+    _rewrite(bad_version, lambda p: p.update(version=99))
+    with pytest.raises(ValueError, match="version 99"):
+        load_policy(bad_version)
+
+
+def test_wrong_shapes_are_refused(run_a, tmp_path):
+    pol = str(tmp_path / "shape.msgpack")
+    open(pol, "wb").write(open(os.path.join(run_a.out_dir, "policy.msgpack"), "rb").read())
+
+    def widen(p):
+        dense = p["params"]["params"]["actor"]["Dense_0"]
+        dense["bias"] = np.zeros(9, np.float32)
+
+    _rewrite(pol, widen)
+    with pytest.raises(ValueError, match="shape"):
+        load_policy(pol)
+    # A checkpoint of this run does not fit a network of another size.
+    bigger = TINY.replace(hidden_sizes=(16, 16))
+    with pytest.raises(ValueError, match="shape"):
+        ppo.train(bigger, env=toy_env, resume=run_a.out_dir, save=False, progress=False)
+
+
+def test_config_flags_and_json():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_config_args(parser)
+    args = parser.parse_args(
+        [
+            "--gamma",
+            "2",
+            "--delta",
+            "0",
+            "--history",
+            "5",
+            "--no-obs-matching",
+            "--hidden-sizes",
+            "16",
+            "16",
+            "--total-steps",
+            "1024",
+            "--lr",
+            "1e-3",
+            "--seed",
+            "7",
+        ]
+    )
+    cfg = config_from_args(args)
+    assert (cfg.gamma_s, cfg.delta_s, cfg.history, cfg.obs_matching) == (2.0, 0.0, 5, False)
+    assert cfg.hidden_sizes == (16, 16) and cfg.total_env_steps == 1024 and cfg.seed == 7
+    assert cfg.num_envs == PPOConfig().num_envs  # flags not given keep the base
+    assert PPOConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        PPOConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="divisible"):
+        PPOConfig(num_envs=3, rollout_len=5, num_minibatches=4)
+
+
+def test_cli_train_and_resume(tmp_path):
+    out = str(tmp_path / "cli")
+    flags = [
+        "--env",
+        "toy_env",
+        "--history",
+        "3",
+        "--episode-s",
+        "12",
+        "--num-envs",
+        "2",
+        "--rollout-len",
+        "8",
+        "--num-minibatches",
+        "2",
+        "--update-epochs",
+        "1",
+        "--hidden-sizes",
+        "8",
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    assert ppo.main(["--out", out, "--total-steps", "32", *flags]) == 0
+    assert len(read_metrics(out)) == 2
+    assert (
+        ppo.main(["--resume", out, "--total-steps", "64", "--no-progress", "--no-tensorboard"]) == 0
+    )
+    rows = read_metrics(out)
+    assert [int(r["update"]) for r in rows] == [1, 2, 3, 4]
+    meta, _ = checkpoint.read_checkpoint(out)
+    assert meta["update"] == 4 and meta["config"]["history"] == 3
+
+
+def test_learns_toy_tracking():
+    cfg = PPOConfig(
+        history=4,
+        episode_s=64,
+        num_envs=8,
+        rollout_len=32,
+        num_minibatches=4,
+        update_epochs=4,
+        total_env_steps=8 * 32 * 50,
+        lr=3e-3,
+        hidden_sizes=(32, 32),
+        seed=0,
+        log_every=10,
+    )
+    result = ppo.train(cfg, env=toy_env, save=False, progress=False)
+    params = toy_env.make_params(**cfg.env_kwargs)
+    keys = jax.random.split(jax.random.PRNGKey(2024), 16)
+    act = make_policy(result.state.params, result.state.norm, cfg).act
+    trained = evaluate(toy_env, params, act, keys, 64)["return"].mean()
+    const = evaluate(toy_env, params, constant_action(0.0), keys, 64)["return"].mean()
+    assert trained > 0.5 * const  # returns are negative: at least halve the loss
+    assert result.rows[-1]["reward_mean"] > result.rows[0]["reward_mean"]
+
+
+_SHARDED_SCRIPT = """
+import jax, toy_env
+from train import ppo
+from train.config import PPOConfig
+assert len(jax.devices()) == 2, jax.devices()
+cfg = PPOConfig(history=4, episode_s=16, num_envs=4, rollout_len=8, num_minibatches=2,
+                update_epochs=2, total_env_steps=4 * 32, hidden_sizes=(8, 8))
+r = ppo.train(cfg, env=toy_env, save=False, progress=False)
+assert ppo.trace_count(toy_env, cfg) == 1
+assert r.state.rollout.obs.sharding.spec == jax.sharding.PartitionSpec("lines")
+assert int(r.state.update) == 4
+print("SHARDED_OK")
+"""
+
+
+def test_lines_sharded_over_two_cpu_devices():
+    import subprocess
+    import sys
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    root = os.path.dirname(os.path.dirname(here))
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "PYTHONPATH": os.pathsep.join([root, here, os.environ.get("PYTHONPATH", "")]),
+        "JAX_PLATFORMS": "cpu",
+    }
+    out = subprocess.run(
+        [sys.executable, "-c", _SHARDED_SCRIPT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert "SHARDED_OK" in out.stdout, out.stderr[-3000:]

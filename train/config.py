@@ -1,0 +1,241 @@
+"""PPO hyper-parameters and environment options, with argparse conversion.
+
+`PPOConfig` is a frozen (hashable) dataclass: it is passed to the jitted update as a
+static argument, so every field must be a hashable Python value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from typing import Any
+
+# Environment options that a trained policy must be evaluated with.
+ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history")
+
+# Reward weights of the training environment (they do not change evaluation metrics).
+REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
+
+# Short command-line spellings for some fields (the rest use --field-name).
+_FLAG_ALIASES = {
+    "gamma_s": "--gamma",
+    "delta_s": "--delta",
+    "total_env_steps": "--total-steps",
+}
+
+_HELP = {
+    "gamma_s": "control delay gamma [s]",
+    "delta_s": "planned delay delta [s]",
+    "obs_matching": "feed back the observation predicted for k + gamma + delta",
+    "history": "steps of feature history in the observation",
+    "episode_s": "episode length [simulated s]",
+    "mu_prod": "reward weight of a lost product",
+    "mu_box": "reward weight of a lost empty box",
+    "mu_partial": "reward weight of a lost partly filled box",
+    "zeta": "reward weight of |v_B[k] - v_B[k-1]| [per m/s]",
+    "seed": "PRNG seed (same seed -> same metrics on CPU)",
+    "num_envs": "parallel lines",
+    "rollout_len": "env steps per line per update",
+    "num_minibatches": "minibatches per epoch",
+    "update_epochs": "PPO epochs per update",
+    "lr": "initial Adam learning rate",
+    "lr_end_frac": "final learning rate as a fraction of --lr (linear decay)",
+    "adam_eps": "Adam epsilon",
+    "total_env_steps": "total env steps (all lines together)",
+    "gae_lambda": "GAE lambda",
+    "discount": "discount factor",
+    "clip_eps": "PPO clipping epsilon",
+    "vf_coef": "value loss coefficient",
+    "ent_coef": "entropy bonus coefficient",
+    "max_grad_norm": "global gradient-norm clip",
+    "hidden_sizes": "hidden layer widths (shared by actor and critic MLPs)",
+    "init_log_std": "initial log std of the Gaussian policy",
+    "reward_scale": "multiply rewards by this before learning",
+    "normalize_obs": "running mean/var observation normalisation",
+    "normalize_advantages": "normalise advantages over the batch",
+    "normalize_rewards": "divide rewards by the running std of the discounted return",
+    "clip_per_network": "clip the actor's and the critic's gradient norms separately",
+    "obs_clip": "clip normalised observations to +-this",
+    "log_every": "updates per progress/metrics row",
+    "checkpoint_every": "updates between checkpoints (0: only at the end)",
+    "keep_checkpoints": "checkpoints kept on disk",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Every PPO hyper-parameter plus the environment options.
+
+    Attributes:
+        gamma_s, delta_s, obs_matching, history, episode_s: environment options,
+            passed to `env.make_params`.
+        mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
+        seed: PRNG seed.
+        num_envs: parallel environments N.
+        rollout_len: time steps T per environment per update (batch = N * T).
+        num_minibatches, update_epochs: SGD structure of one update.
+        lr, lr_end_frac, adam_eps: Adam with a linear decay from lr to
+            lr * lr_end_frac over all SGD steps.
+        total_env_steps: training length in env steps summed over environments.
+        gae_lambda, discount, clip_eps, vf_coef, ent_coef, max_grad_norm: PPO.
+        hidden_sizes: MLP widths of the actor and of the critic.
+        init_log_std: initial state-independent log std of the policy.
+        reward_scale: reward multiplier applied before GAE.
+        normalize_rewards: divide (scaled) rewards by the running std of the
+            per-line discounted return (as SB3's VecNormalize) before GAE.
+        clip_per_network: apply max_grad_norm to the actor (with log std) and to
+            the critic separately, so a large value loss cannot starve the actor.
+        normalize_obs, obs_clip: running observation normalisation.
+        normalize_advantages: normalise advantages over the batch.
+        log_every, checkpoint_every, keep_checkpoints: driver bookkeeping.
+    """
+
+    # Environment options.
+    gamma_s: float = 1.0
+    delta_s: float = 8.0
+    obs_matching: bool = True
+    history: int = 30
+    episode_s: float = 1800.0
+    mu_prod: float = 1.0
+    mu_box: float = 20.0
+    mu_partial: float = 20.0
+    zeta: float = 5.0
+    # Run.
+    seed: int = 0
+    num_envs: int = 16
+    rollout_len: int = 256
+    num_minibatches: int = 8
+    update_epochs: int = 4
+    total_env_steps: int = 12_300_000
+    # Optimiser.
+    lr: float = 3e-4
+    lr_end_frac: float = 0.0
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    # PPO.
+    gae_lambda: float = 0.95
+    discount: float = 0.99
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    # Networks.
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    init_log_std: float = -0.5
+    # Pre-processing.
+    reward_scale: float = 1.0
+    normalize_rewards: bool = True
+    clip_per_network: bool = True
+    normalize_obs: bool = True
+    obs_clip: float = 10.0
+    normalize_advantages: bool = True
+    # Driver.
+    log_every: int = 1
+    checkpoint_every: int = 50
+    keep_checkpoints: int = 3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if self.batch_size % self.num_minibatches:
+            raise ValueError(
+                f"num_envs * rollout_len = {self.batch_size} is not divisible by "
+                f"num_minibatches = {self.num_minibatches}"
+            )
+        for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per update, num_envs * rollout_len."""
+        return self.num_envs * self.rollout_len
+
+    @property
+    def minibatch_size(self) -> int:
+        """Transitions per minibatch."""
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """Updates in the whole run (at least one)."""
+        return max(1, self.total_env_steps // self.batch_size)
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for `env.make_params`."""
+        return {k: getattr(self, k) for k in (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, "episode_s")}
+
+    @property
+    def env_overrides(self) -> dict[str, Any]:
+        """The environment options a trained policy must be evaluated with."""
+        return {k: getattr(self, k) for k in ENV_OVERRIDE_KEYS}
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        """Returns a copy with `changes` applied (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible dict of all fields."""
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    def to_json(self) -> str:
+        """Sorted JSON string of `to_dict`."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PPOConfig:
+        """Inverse of `to_dict`; unknown keys raise ValueError."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown PPOConfig fields: {unknown}")
+        return cls(**d)
+
+
+def _flag(name: str) -> str:
+    return _FLAG_ALIASES.get(name, "--" + name.replace("_", "-"))
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    """Adds one flag per `PPOConfig` field; every default is None (= not given).
+
+    Booleans get `--x/--no-x`; `hidden_sizes` takes several ints.
+    """
+    group = parser.add_argument_group("PPO / environment options")
+    for field in dataclasses.fields(PPOConfig):
+        flags = [_flag(field.name)]
+        if field.name in _FLAG_ALIASES:
+            flags.append("--" + field.name.replace("_", "-"))
+        kwargs: dict[str, Any] = {
+            "dest": field.name,
+            "default": None,
+            "help": f"{_HELP.get(field.name, field.name)} (default {field.default})",
+        }
+        if isinstance(field.default, bool):
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif isinstance(field.default, tuple):
+            kwargs.update(nargs="+", type=int, metavar="N")
+        else:
+            kwargs["type"] = type(field.default)
+        group.add_argument(*flags, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace, base: PPOConfig | None = None) -> PPOConfig:
+    """Builds a config from `base` (default: defaults) and the flags given.
+
+    Args:
+        args: namespace from a parser extended by `add_config_args`.
+        base: config whose values are kept for flags not given.
+
+    Returns:
+        The merged `PPOConfig`.
+    """
+    base = base or PPOConfig()
+    changes = {}
+    for field in dataclasses.fields(PPOConfig):
+        value = getattr(args, field.name, None)
+        if value is not None:
+            changes[field.name] = tuple(value) if field.name == "hidden_sizes" else value
+    return base.replace(**changes)

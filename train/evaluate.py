@@ -1,0 +1,65 @@
+"""Returns of a policy on fixed randomised scenarios (one episode per key)."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _episode(key, act_fn, num_steps: int, *, env, env_params):
+    """One episode from reset(key): sums of reward and losses, final performance."""
+    state = env.reset(key, env_params)
+    obs = env.observe(state, env_params)
+
+    def body(carry, _):
+        state, obs, sums = carry
+        action = jnp.asarray(act_fn(obs), jnp.float32).reshape(())
+        state, obs, reward, _, _, info = env.step(state, action, env_params)
+        sums = {
+            "return": sums["return"] + reward,
+            "lost_products": sums["lost_products"] + info["lost_products"],
+            "lost_boxes": sums["lost_boxes"]
+            + info["lost_empty_boxes"]
+            + info["lost_partial_boxes"],
+            "performance_pct": info["performance_pct"].astype(jnp.float32),
+        }
+        return (state, obs, sums), None
+
+    zeros = {
+        "return": jnp.float32(0),
+        "lost_products": jnp.int32(0),
+        "lost_boxes": jnp.int32(0),
+        "performance_pct": jnp.float32(0),
+    }
+    (_, _, sums), _ = jax.lax.scan(body, (state, obs, zeros), None, length=num_steps)
+    return sums
+
+
+def evaluate(
+    env, env_params, act_fn: Callable, keys: jax.Array, num_steps: int
+) -> dict[str, np.ndarray]:
+    """Runs one episode of `num_steps` per key (vmapped, jitted).
+
+    Args:
+        env: env module-like object.
+        env_params: its params.
+        act_fn: pure jittable obs float32 [D] -> action float32 [] in [-1, 1].
+        keys: PRNG keys [K], one scenario each (fixed keys = fixed scenarios).
+        num_steps: steps per episode (at most the env's episode length).
+
+    Returns:
+        dict of numpy [K]: return, lost_products, lost_boxes, performance_pct.
+    """
+    run = functools.partial(
+        _episode, act_fn=act_fn, num_steps=num_steps, env=env, env_params=env_params
+    )
+    return jax.device_get(jax.jit(jax.vmap(run))(keys))
+
+
+def constant_action(value: float) -> Callable:
+    """A policy that always returns `value`."""
+    return lambda obs: jnp.float32(value)

@@ -1,0 +1,170 @@
+"""Deployable deterministic policy: small data-only msgpack file.
+
+File layout (one msgpack map):
+    format:  "packline.policy"
+    version: FORMAT_VERSION
+    meta:    JSON string {config, env_overrides, obs_dim, hidden_sizes, shapes}
+    params:  flax state dict of the actor-critic parameters
+    norm:    {"count", "mean", "m2"} running observation statistics
+
+`load_policy` rebuilds the network from the metadata and refuses any file whose
+format, version or array shapes do not match.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+from train import checkpoint, networks
+from train.config import PPOConfig
+from train.normalize import RunningNorm, normalize
+
+FORMAT = "packline.policy"
+FORMAT_VERSION = 1
+
+
+@struct.dataclass
+class Policy:
+    """A trained deterministic policy.
+
+    Attributes:
+        params: actor-critic parameters.
+        norm: observation statistics used in training.
+        hidden_sizes: MLP widths (static).
+        normalize_obs: whether observations are standardised (static).
+        obs_clip: clip of standardised observations (static).
+        overrides: env options it was trained with, as sorted (key, value) pairs.
+        config_json: the full training `PPOConfig` as JSON (static).
+    """
+
+    params: Any
+    norm: RunningNorm
+    hidden_sizes: tuple[int, ...] = struct.field(pytree_node=False)
+    normalize_obs: bool = struct.field(pytree_node=False)
+    obs_clip: float = struct.field(pytree_node=False)
+    overrides: tuple[tuple[str, Any], ...] = struct.field(pytree_node=False)
+    config_json: str = struct.field(pytree_node=False)
+
+    @property
+    def env_overrides(self) -> dict[str, Any]:
+        """Env options (gamma_s, delta_s, obs_matching, history) to evaluate with."""
+        return dict(self.overrides)
+
+    @property
+    def config(self) -> PPOConfig:
+        """The training configuration."""
+        return PPOConfig.from_dict(json.loads(self.config_json))
+
+    @property
+    def obs_dim(self) -> int:
+        """Observation size D the policy expects."""
+        return int(self.norm.mean.shape[0])
+
+    def act(self, obs: jnp.ndarray) -> jnp.ndarray:
+        """Deterministic action; pure and jittable.
+
+        Args:
+            obs: float32 [D] (or [..., D]) raw env observation.
+
+        Returns:
+            float32 [] (or [...]) normalised action in [-1, 1] (clipped mean).
+        """
+        obs = jnp.asarray(obs, jnp.float32)
+        if self.normalize_obs:
+            obs = normalize(self.norm, obs, self.obs_clip)
+        network = networks.make_network(self.hidden_sizes)
+        mean, _, _ = network.apply(self.params, obs)
+        return networks.deterministic_action(mean[..., 0]).astype(jnp.float32)
+
+
+def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
+    """Wraps trained parameters and statistics into a `Policy`."""
+    return Policy(
+        params=params,
+        norm=norm,
+        hidden_sizes=tuple(config.hidden_sizes),
+        normalize_obs=config.normalize_obs,
+        obs_clip=float(config.obs_clip),
+        overrides=tuple(sorted(config.env_overrides.items())),
+        config_json=config.to_json(),
+    )
+
+
+def save_policy(path: str, params, normaliser: RunningNorm, config: PPOConfig) -> str:
+    """Writes a policy file.
+
+    Args:
+        path: output file (conventionally *.msgpack).
+        params: actor-critic parameters.
+        normaliser: running observation statistics.
+        config: the training config (gives network shape and env options).
+
+    Returns:
+        `path`.
+    """
+    obs_dim = int(normaliser.mean.shape[0])
+    shapes = jax.tree_util.tree_map(lambda x: list(np.shape(x)), params)
+    meta = {
+        "config": config.to_dict(),
+        "env_overrides": config.env_overrides,
+        "obs_dim": obs_dim,
+        "hidden_sizes": list(config.hidden_sizes),
+        "shapes": serialization.to_state_dict(shapes),
+    }
+    to_np = lambda tree: jax.tree_util.tree_map(np.asarray, tree)  # noqa: E731
+    payload = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "meta": json.dumps(meta, sort_keys=True),
+        "params": serialization.to_state_dict(to_np(params)),
+        "norm": {
+            "count": np.asarray(normaliser.count),
+            "mean": np.asarray(normaliser.mean),
+            "m2": np.asarray(normaliser.m2),
+        },
+    }
+    checkpoint.write_atomic(path, serialization.to_bytes(payload))
+    return path
+
+
+def load_policy(path: str) -> Policy:
+    """Reads a policy file written by `save_policy`.
+
+    Raises:
+        ValueError: unreadable file, other format or version, or arrays whose
+            shapes do not match the network the metadata describes.
+    """
+    payload = checkpoint.read_payload(path, FORMAT, FORMAT_VERSION)
+    try:
+        meta = json.loads(payload["meta"])
+        config = PPOConfig.from_dict(meta["config"])
+        obs_dim = int(meta["obs_dim"])
+        raw_params, raw_norm = payload["params"], payload["norm"]
+        norm_leaves = [np.asarray(raw_norm[k]) for k in ("count", "mean", "m2")]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"policy file {path!r} is damaged ({e!r})") from e
+    network = networks.make_network(config.hidden_sizes, config.init_log_std)
+    template = jax.eval_shape(
+        lambda key: networks.init_params(network, key, obs_dim), jax.random.PRNGKey(0)
+    )
+    t_state = serialization.to_state_dict(template)
+    if jax.tree_util.tree_structure(t_state) != jax.tree_util.tree_structure(raw_params):
+        raise ValueError(
+            f"policy file {path!r}: parameter tree does not match the network "
+            f"{config.hidden_sizes} for obs_dim {obs_dim}"
+        )
+    flat = [np.asarray(x) for x in jax.tree_util.tree_leaves(raw_params)]
+    params = checkpoint.restore_into(template, flat, what=f"policy file {path!r}")
+    norm_template = jax.eval_shape(
+        lambda: RunningNorm(
+            count=jnp.float32(0), mean=jnp.zeros((obs_dim,)), m2=jnp.zeros((obs_dim,))
+        )
+    )
+    norm = checkpoint.restore_into(norm_template, norm_leaves, what=f"policy file {path!r} norm")
+    return make_policy(params, norm, config)

@@ -1,0 +1,269 @@
+"""Environment rollouts of N parallel lines with `lax.scan` and auto-reset.
+
+The environment is any module-like object with the `packline.env` API:
+`make_params`, `reset(key, params)`, `observe(state, params)`,
+`step(state, action, params) -> (state, obs, reward, terminated, truncated, info)`
+and `obs_dim(params)`. Resets are expensive, so finished lines are reset inside a
+`lax.cond` that only runs when some line is done, each time with a fresh key.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from train import networks
+from train.normalize import RunningNorm, normalize
+
+
+@struct.dataclass
+class EpisodeAcc:
+    """Per-line running sums of the current episode, each float32 [N]."""
+
+    ret: jnp.ndarray
+    lost_products: jnp.ndarray
+    lost_empty_boxes: jnp.ndarray
+    lost_partial_boxes: jnp.ndarray
+
+
+@struct.dataclass
+class RolloutState:
+    """Carry between rollouts.
+
+    Attributes:
+        env_state: batched env state pytree, leading axis N.
+        obs: float32 [N, D] raw observation of `env_state`.
+        acc: running sums of the episodes in progress.
+    """
+
+    env_state: object
+    obs: jnp.ndarray
+    acc: EpisodeAcc
+
+
+@struct.dataclass
+class Transition:
+    """One time step of N lines (a [T, N, ...] stack after the scan).
+
+    Attributes:
+        obs: float32 [N, D] normalised observation the action was chosen on.
+        raw_obs: float32 [N, D] raw observation (for the normaliser update).
+        action: float32 [N, A] raw Gaussian sample (the env received it clipped).
+        log_prob: float32 [N] log density of `action` at collection.
+        value: float32 [N] V(obs).
+        next_value: float32 [N] V(next obs before any reset).
+        reward: float32 [N] raw env reward.
+        terminated: bool [N].
+        truncated: bool [N].
+    """
+
+    obs: jnp.ndarray
+    raw_obs: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    next_value: jnp.ndarray
+    reward: jnp.ndarray
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+
+
+@struct.dataclass
+class EpisodeEnd:
+    """Statistics of the episodes that ended at a step, each [N] (zero if not done).
+
+    Attributes:
+        done: float32 1 where an episode ended.
+        ret, performance_pct, lost_products, lost_empty_boxes, lost_partial_boxes:
+            totals of the finished episode (performance from the env's info).
+    """
+
+    done: jnp.ndarray
+    ret: jnp.ndarray
+    performance_pct: jnp.ndarray
+    lost_products: jnp.ndarray
+    lost_empty_boxes: jnp.ndarray
+    lost_partial_boxes: jnp.ndarray
+
+
+@struct.dataclass
+class Batch:
+    """Flat training batch, leading axis B (see `Transition`)."""
+
+    obs: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    advantages: jnp.ndarray
+    returns: jnp.ndarray
+
+
+def select_lines(mask: jnp.ndarray, new, old):
+    """Per line, takes `new` where `mask` [N] is True and `old` elsewhere."""
+
+    def pick(n, o):
+        m = mask.reshape(mask.shape + (1,) * (n.ndim - mask.ndim))
+        return jnp.where(m, n, o)
+
+    return jax.tree_util.tree_map(pick, new, old)
+
+
+def reset_lines(key: jax.Array, num_envs: int, *, env, env_params):
+    """Resets `num_envs` lines with independent keys.
+
+    Returns:
+        (env_state with leading axis N, raw obs float32 [N, D]).
+    """
+    keys = jax.random.split(key, num_envs)
+    state = jax.vmap(env.reset, in_axes=(0, None))(keys, env_params)
+    obs = jax.vmap(env.observe, in_axes=(0, None))(state, env_params)
+    return state, obs
+
+
+def reset_done_lines(
+    key: jax.Array, env_state, obs: jnp.ndarray, done: jnp.ndarray, *, env, env_params
+):
+    """Auto-reset: replaces finished lines by fresh episodes (fresh key each time).
+
+    The (expensive) reset runs only when some line is done (`lax.cond`); the reset
+    states are selected only where `done` [N] is True.
+
+    Returns:
+        (env_state, raw obs float32 [N, D]) after the reset.
+    """
+
+    def do_reset(operands):
+        key, env_state, obs, done = operands
+        fresh_state, fresh_obs = reset_lines(key, done.shape[0], env=env, env_params=env_params)
+        return select_lines(done, fresh_state, env_state), select_lines(done, fresh_obs, obs)
+
+    def keep(operands):
+        return operands[1], operands[2]
+
+    return jax.lax.cond(jnp.any(done), do_reset, keep, (key, env_state, obs, done))
+
+
+def init_rollout_state(key: jax.Array, num_envs: int, *, env, env_params) -> RolloutState:
+    """Starts `num_envs` lines (all at episode start) with zero episode sums."""
+    env_state, obs = reset_lines(key, num_envs, env=env, env_params=env_params)
+    zeros = jnp.zeros((num_envs,), jnp.float32)
+    acc = EpisodeAcc(
+        ret=zeros, lost_products=zeros, lost_empty_boxes=zeros, lost_partial_boxes=zeros
+    )
+    return RolloutState(env_state=env_state, obs=obs.astype(jnp.float32), acc=acc)
+
+
+def maybe_normalize(norm: RunningNorm, obs: jnp.ndarray, config) -> jnp.ndarray:
+    """Normalises `obs` [..., D] if `config.normalize_obs`, else returns it."""
+    if config.normalize_obs:
+        return normalize(norm, obs, config.obs_clip)
+    return obs.astype(jnp.float32)
+
+
+def accumulate_episode(acc: EpisodeAcc, reward, info, done) -> tuple[EpisodeAcc, EpisodeEnd]:
+    """Adds a step to the episode sums; emits and clears those of finished lines.
+
+    Args:
+        acc: sums before the step, [N] each.
+        reward: float32 [N]; info: dict of [N] arrays; done: bool [N].
+
+    Returns:
+        (sums after the step, zeroed where done; statistics of finished episodes).
+    """
+    f32 = jnp.float32
+    new = EpisodeAcc(
+        ret=acc.ret + reward.astype(f32),
+        lost_products=acc.lost_products + info["lost_products"].astype(f32),
+        lost_empty_boxes=acc.lost_empty_boxes + info["lost_empty_boxes"].astype(f32),
+        lost_partial_boxes=acc.lost_partial_boxes + info["lost_partial_boxes"].astype(f32),
+    )
+    d = done.astype(f32)
+    perf = jnp.nan_to_num(info["performance_pct"].astype(f32))
+    end = EpisodeEnd(
+        done=d,
+        ret=new.ret * d,
+        performance_pct=perf * d,
+        lost_products=new.lost_products * d,
+        lost_empty_boxes=new.lost_empty_boxes * d,
+        lost_partial_boxes=new.lost_partial_boxes * d,
+    )
+    keep = 1.0 - d
+    cleared = jax.tree_util.tree_map(lambda x: x * keep, new)
+    return cleared, end
+
+
+def env_step(
+    carry: RolloutState, key: jax.Array, *, params, norm, network, env, env_params, config
+) -> tuple[RolloutState, tuple[Transition, EpisodeEnd]]:
+    """One control step of N lines: act, step, bootstrap value, auto-reset.
+
+    Args:
+        carry: rollout state before the step.
+        key: PRNG key of this step.
+        params, norm, network: policy parameters, observation statistics, module.
+        env, env_params, config: environment module, its params, `PPOConfig`.
+
+    Returns:
+        (rollout state after the step, (transition [N], finished-episode stats [N])).
+    """
+    k_act, k_reset = jax.random.split(key)
+    obs = maybe_normalize(norm, carry.obs, config)
+    mean, log_std, value = network.apply(params, obs)
+    action, log_prob = networks.sample_action(k_act, mean, log_std)
+    env_action = jnp.clip(action[..., 0], -1.0, 1.0)
+    env_state, next_obs, reward, terminated, truncated, info = jax.vmap(
+        env.step, in_axes=(0, 0, None)
+    )(carry.env_state, env_action, env_params)
+    next_obs = next_obs.astype(jnp.float32)
+    _, _, next_value = network.apply(params, maybe_normalize(norm, next_obs, config))
+    done = jnp.logical_or(terminated, truncated)
+    acc, end = accumulate_episode(carry.acc, reward, info, done)
+    env_state, next_obs = reset_done_lines(
+        k_reset, env_state, next_obs, done, env=env, env_params=env_params
+    )
+    transition = Transition(
+        obs=obs,
+        raw_obs=carry.obs,
+        action=action,
+        log_prob=log_prob,
+        value=value,
+        next_value=next_value,
+        reward=reward.astype(jnp.float32),
+        terminated=terminated,
+        truncated=truncated,
+    )
+    return RolloutState(env_state=env_state, obs=next_obs, acc=acc), (transition, end)
+
+
+def rollout(
+    params,
+    norm: RunningNorm,
+    state: RolloutState,
+    key: jax.Array,
+    *,
+    network,
+    env,
+    env_params,
+    config,
+) -> tuple[RolloutState, Transition, EpisodeEnd]:
+    """Runs `config.rollout_len` steps of `config.num_envs` lines (`lax.scan`).
+
+    Returns:
+        (final rollout state, transitions [T, N, ...], finished-episode stats [T, N]).
+    """
+
+    def body(carry, step_key):
+        return env_step(
+            carry,
+            step_key,
+            params=params,
+            norm=norm,
+            network=network,
+            env=env,
+            env_params=env_params,
+            config=config,
+        )
+
+    keys = jax.random.split(key, config.rollout_len)
+    state, (transitions, ends) = jax.lax.scan(body, state, keys)
+    return state, transitions, ends
