@@ -20,6 +20,7 @@ from tqdm import tqdm
 from eval import controllers as ec
 from eval import tables
 from eval.runs import make_runner, run_trace, trace_params
+from packline import scenarios as sc
 from packline import traces as tr
 from packline.config import EnvConfig
 from packline.scenarios import TraceTickError
@@ -79,7 +80,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
     cfg = EnvConfig(dt=args.dt, history=history)
     longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
     capacity = max(512, -(-longest // 512) * 512)
-    log_len = max(int(t.duration_s) for t in traces)
+    log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
     runner = make_runner(spec.make, log_len)
     rows, logs = [], []
     bar = tqdm(traces, desc=spec.name, disable=args.no_progress, file=sys.stderr)

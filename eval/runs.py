@@ -69,13 +69,13 @@ def make_runner(act_factory, log_len: int):
 
 def trace_params(trace, cfg: EnvConfig, capacity: int, **overrides):
     """Env params replaying ``trace`` (a :class:`packline.traces.Trace`)."""
-    scen, cfg = sc.trace_scenario(trace.times_s, trace.lanes, cfg, trace.name, capacity)
+    scen, cfg = sc.trace_scenario(trace.times_s, trace.lanes, cfg, trace.path, capacity)
     return env.make_params(cfg, scen, **overrides)
 
 
 def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
     """Run one trace ``repeats`` times (first compiles); metrics and median time."""
-    n = int(trace.duration_s)
+    n = sc.replay_steps(trace.times_s, params.cfg)
     key = jax.random.PRNGKey(seed)
     times = []
     for _ in range(max(repeats, 1) + 1):
@@ -85,6 +85,7 @@ def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
         times.append(time.perf_counter() - t0)
     metrics = {k: _py(v) for k, v in summary.items()}
     metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n
+    metrics["replayed_s"] = n * params.cfg.control_s
     log = {k: np.asarray(v)[:n] for k, v in logs.items()}
     return RunResult(metrics, log)
 

@@ -69,7 +69,7 @@ def format_table(rows: list[dict], summary: dict, title: str) -> str:
     head = ["scenario", *[c[1] for c in COLUMNS], "constraints"]
     lines = [[r["name"], *[_cell(r[k], f, k) for k, _, f in COLUMNS], _verdict(r)] for r in rows]
     mean = ["mean (std)"]
-    for k, _, f in COLUMNS:
+    for k, _, _ in COLUMNS:
         s = summary[k]
         scale = 1000.0 if k == "mean_abs_accel" else 1.0
         if s["mean"] is None:
@@ -80,11 +80,12 @@ def format_table(rows: list[dict], summary: dict, title: str) -> str:
     mean.append("all met" if summary["all_constraints_met"] else "violated")
     lines.append(mean)
     widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
-    fmt = "  ".join("{:>%d}" % w for w in widths)
+    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
     out = [title, fmt.format(*head), *[fmt.format(*ln) for ln in lines]]
     out.append(
         f"constraints met on {n} scenarios: performance >= {PERF_MIN}% "
-        f"{summary['performance_ok_count']}/{n}, no empty box {summary['no_empty_boxes_count']}/{n}, "
+        f"{summary['performance_ok_count']}/{n}, "
+        f"no empty box {summary['no_empty_boxes_count']}/{n}, "
         f"no partly filled box {summary['no_partial_boxes_count']}/{n}, "
         f"max |a_B| <= a_B,max {summary['accel_ok_count']}/{n}; "
         f"lost products in total {summary['products_lost_total']}"

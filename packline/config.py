@@ -227,9 +227,9 @@ _FLOAT_FIELDS = dict(
     warm_speed=-1.0,
     inflow_hi=200.0,
     mu_prod=1.0,
-    mu_box=10.0,
-    mu_partial=10.0,
-    zeta=2.0,
+    mu_box=5.0,
+    mu_partial=5.0,
+    zeta=20.0,
     episode_s=1800.0,
 )
 

@@ -10,6 +10,7 @@ with counter-based hash noise (see :mod:`packline.rng`).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -238,7 +239,8 @@ def trace_ticks(times_s: np.ndarray, lanes: np.ndarray, dt: float, name: str = "
         if same.size:
             i = same[0]
             raise TraceTickError(
-                f"{name}: lane {lane} rows {rows[i] + 2} and {rows[i + 1] + 2} fall in one "
+                f"{name}: lane {lane}, lines {rows[i] + 2} and {rows[i + 1] + 2} "
+                f"(column time_s) fall in one "
                 f"tick of {dt} s; use a smaller --dt"
             )
         out.append(t)
@@ -278,3 +280,20 @@ def trace_scenario(
         warm_rate=jnp.asarray(np.maximum(warm, 0.5), jnp.float32),
     )
     return sc, cfg
+
+
+def replay_steps(times_s, cfg: EnvConfig) -> int:
+    """Control steps that replay a trace in full.
+
+    The trace's duration (its last detection rounded up to the second), extended by
+    one step when the last detection rounds onto the tick that ends it (a detection
+    at exactly 600.000 s is replayed, not cut off).
+    """
+    times = np.asarray(times_s, np.float64)
+    if times.size == 0:
+        return 0
+    last = float(times.max())
+    duration = math.ceil(last - 1e-9)
+    last_tick = int(np.rint(last / cfg.dt))
+    needed = math.ceil((last_tick + 1) / cfg.ticks_per_step)
+    return max(round(duration / cfg.control_s), needed)

@@ -98,16 +98,16 @@ class PPOConfig:
     history: int = 30
     episode_s: float = 1800.0
     mu_prod: float = 1.0
-    mu_box: float = 20.0
-    mu_partial: float = 20.0
-    zeta: float = 5.0
+    mu_box: float = 5.0
+    mu_partial: float = 5.0
+    zeta: float = 20.0
     # Run.
     seed: int = 0
-    num_envs: int = 16
-    rollout_len: int = 256
+    num_envs: int = 256
+    rollout_len: int = 64
     num_minibatches: int = 8
     update_epochs: int = 4
-    total_env_steps: int = 12_300_000
+    total_env_steps: int = 12_000_000
     # Optimiser.
     lr: float = 3e-4
     lr_end_frac: float = 0.0
@@ -121,7 +121,7 @@ class PPOConfig:
     ent_coef: float = 0.0
     # Networks.
     hidden_sizes: tuple[int, ...] = (64, 64)
-    init_log_std: float = -0.5
+    init_log_std: float = -2.0
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True
@@ -130,7 +130,7 @@ class PPOConfig:
     obs_clip: float = 10.0
     normalize_advantages: bool = True
     # Driver.
-    log_every: int = 1
+    log_every: int = 5
     checkpoint_every: int = 50
     keep_checkpoints: int = 3
 

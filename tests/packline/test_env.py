@@ -46,7 +46,7 @@ def test_vmap_equals_loop(params):
     reset_j, step_j = jax.jit(env.reset), jax.jit(env.step)
     for i in range(3):
         single = step_j(reset_j(keys[i], params), actions[i], params)
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], batched), single)
+        chex.assert_trees_all_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
 
 def test_no_retracing(params):

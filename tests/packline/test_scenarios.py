@@ -6,29 +6,32 @@ import numpy as np
 import pytest
 
 from packline import env
+from packline import scenarios as sc
 from packline.config import EnvConfig, matched_speed
 from packline.traces import load_validation_traces
 from tests.packline.helpers import run, summary, synthetic_trace, trace_params
 
-DIP = [(150.0, 127.5), (60.0, 105.0), (90.0, 127.5), (40.0, 100.0), (160.0, 127.5)]
+# Steady 127.5/min per lane with two dips; interarrival spread like the recorded traces.
+DIP = [(150.0, 127.5), (60.0, 95.0), (90.0, 127.5), (40.0, 90.0), (160.0, 127.5)]
 
 
 @pytest.fixture(scope="module")
 def dip():
-    return synthetic_trace(DIP, 500.0, seed=1)
+    return synthetic_trace(DIP, 500.0, seed=1, jitter=0.2)
 
 
 def test_inflow_dip_constant_speed_lets_unfilled_boxes_out(dip):
     p = trace_params(*dip)
     v = 0.998 * float(matched_speed(2 * 127.5 / 60.0, p))
-    m = summary(run(p, jax.random.PRNGKey(0), "constant", 500, v))
+    n = sc.replay_steps(dip[0], p.cfg)
+    m = summary(run(p, jax.random.PRNGKey(0), "constant", n, v))
     assert m["products_detected"] == len(dip[0])
     assert m["lost_partial_boxes"] + m["lost_empty_boxes"] >= 3
 
 
 def test_inflow_dip_baseline_fills_boxes_but_loses_products_and_brakes(dip):
     p = trace_params(*dip, delta_s=0.0)
-    m = summary(run(p, jax.random.PRNGKey(0), "baseline", 500))
+    m = summary(run(p, jax.random.PRNGKey(0), "baseline", sc.replay_steps(dip[0], p.cfg)))
     assert m["lost_partial_boxes"] <= 1 and m["lost_empty_boxes"] == 0
     assert m["products_lost"] > 0
     assert m["max_abs_accel"] > float(p.a_max)
@@ -61,11 +64,11 @@ def test_jitter_on_can_invalidate_committed_plans():
 def test_halving_the_tick(index):
     """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1."""
     trace = load_validation_traces()[index]
-    n = int(trace.duration_s)
     out = {}
     for dt in (0.05, 0.025):
         for kind, delta in (("constant", 8.0), ("baseline", 0.0)):
             p = trace_params(trace.times_s, trace.lanes, EnvConfig(dt=dt), delta_s=delta)
+            n = sc.replay_steps(trace.times_s, p.cfg)
             out[dt, kind] = summary(run(p, jax.random.PRNGKey(0), kind, n, float(p.v_nominal)))
     for kind in ("constant", "baseline"):
         a, b = out[0.05, kind], out[0.025, kind]
@@ -108,3 +111,13 @@ def test_matched_observation_sees_the_future_line():
     # inflow (2, 3) and speeds differ by definition; products (5, 6, 8, 9) match
     np.testing.assert_allclose(fm[[5, 6, 8, 9]], fp[[5, 6, 8, 9]], atol=1e-5)
     assert jnp.isfinite(jnp.asarray(fm)).all()
+
+
+def test_a_detection_on_the_last_tick_is_replayed():
+    times = np.array([0.5, 1.0, 59.0, 120.0])
+    lanes = np.array([0, 1, 0, 1])
+    p = trace_params(times, lanes)
+    n = sc.replay_steps(times, p.cfg)
+    assert n == 121
+    m = summary(run(p, jax.random.PRNGKey(0), "constant", n, 0.14))
+    assert m["products_detected"] == 4
