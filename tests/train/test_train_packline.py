@@ -28,6 +28,10 @@ def test_short_training_beats_nominal_speed():
         lr=3e-4,
         seed=0,
         log_every=10,
+        init_log_std=-0.5,  # a short run needs more exploration than the default
+        mu_box=20.0,
+        mu_partial=20.0,
+        zeta=5.0,
     )
     result = ppo.train(cfg, env=penv, save=False, progress=False)
     params = penv.make_params(**cfg.env_kwargs)

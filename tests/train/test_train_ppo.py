@@ -209,6 +209,8 @@ def test_cli_train_and_resume(tmp_path):
         "1",
         "--hidden-sizes",
         "8",
+        "--log-every",
+        "1",
         "--no-progress",
         "--no-tensorboard",
     ]

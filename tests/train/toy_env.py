@@ -39,8 +39,23 @@ class ToyState:
     lost: jnp.ndarray
 
 
-def make_params(gamma_s=1.0, delta_s=8.0, obs_matching=True, history=30, episode_s=1800.0):
-    """Env params; `episode_s` is the episode length in steps."""
+def make_params(
+    gamma_s=1.0,
+    delta_s=8.0,
+    obs_matching=True,
+    history=30,
+    episode_s=1800.0,
+    mu_prod=1.0,
+    mu_box=1.0,
+    mu_partial=1.0,
+    zeta=0.0,
+):
+    """Env params; `episode_s` is the episode length in steps.
+
+    The reward weights of the packaging line are accepted (the trainer passes
+    them) and ignored: the toy task has its own tracking reward.
+    """
+    del mu_prod, mu_box, mu_partial, zeta
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),
