@@ -57,9 +57,7 @@ def parse(spec: str) -> ControllerSpec:
 
 def _constant(arg: str) -> ControllerSpec:
     if not arg:
-        return ControllerSpec(
-            "constant", "constant", lambda p: pc.constant(float(p.v_nominal)), 8.0, {}
-        )
+        return ControllerSpec("constant", "constant", lambda p: pc.constant(p.v_nominal), 8.0, {})
     try:
         speed = float(arg)
     except ValueError:

@@ -28,7 +28,7 @@ def constant(speed):
     """A controller that always commands ``speed`` m/s."""
 
     def act(state: EnvState, params: EnvParams):
-        return action_of_speed(jnp.float32(speed), params)
+        return action_of_speed(jnp.asarray(speed, jnp.float32), params)
 
     return act
 

@@ -53,6 +53,16 @@ def test_controller_specs():
         ec.parse("rl:/no/such/policy.msgpack")
 
 
+def test_nominal_constant_runs(tmp_path, capsys):
+    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(100))
+    trace = _write(tmp_path / "tiny.csv", "time_s,lane\n" + times + "\n")
+    assert (
+        er.main(["--controller", "constant", "--trace", trace, "--no-progress", "--repeats", "0"])
+        == 0
+    )
+    assert "tiny" in capsys.readouterr().out
+
+
 def test_json_output(tmp_path, capsys):
     times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(240))
     trace = _write(tmp_path / "short.csv", "time_s,lane\n" + times + "\n")
