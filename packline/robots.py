@@ -6,7 +6,9 @@ the robot's hand (a robot holds at most one product). At the place instant the s
 is checked against the executed box position; a place outside the window (the belt
 ran at another speed than planned) is *invalidated*: the robot re-plans to the next
 free slot of its layer that it can reach while holding the product (at most
-``hold_s``, and before its next booked cycle), else the product is *rejected* (lost).
+``hold_s``), else the product is *rejected* (lost). A hold that runs into the
+robot's next booked cycle cancels that booking: its product goes back to the
+scheduler unassigned (see :func:`picks`).
 """
 
 from __future__ import annotations
@@ -100,12 +102,6 @@ def _head(rb: Robots, field):
     q = field.shape[1]
     sel = jnp.arange(q)[None, :] == jnp.mod(rb.q_head, q)[:, None]
     return jnp.sum(jnp.where(sel, field, 0), axis=1)
-
-
-def next_start(rb: Robots, tk: Ticks) -> jnp.ndarray:
-    """Start of each robot's next booked cycle (int32 [4]; FAR if none)."""
-    has = rb.q_tail > rb.q_head
-    return jnp.where(has, _head(rb, rb.q_pick) - tk.pick, FAR)
 
 
 def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
