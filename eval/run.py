@@ -79,7 +79,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
     history = int(over.pop("history", EnvConfig.history))
     cfg = EnvConfig(dt=args.dt, history=history)
     longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
-    capacity = max(512, -(-longest // 512) * 512)
+    capacity = sc.trace_capacity(longest)
     log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
     runner = make_runner(spec.make, log_len)
     rows, logs = [], []

@@ -14,6 +14,7 @@ from flax import struct
 
 from packline.belts import box_x
 from packline.config import EnvParams
+from packline.metrics import by_tag
 
 FAR = 2**30
 
@@ -148,6 +149,4 @@ def place(boxes: Boxes, onehot, layer) -> Boxes:
 
 def count(boxes: Boxes) -> jnp.ndarray:
     """Boxes in the machine by tag, int32 [2]."""
-    return jnp.stack(
-        [jnp.sum(boxes.active & ~boxes.warm), jnp.sum(boxes.active & boxes.warm)]
-    ).astype(jnp.int32)
+    return by_tag(boxes.active, boxes.warm)

@@ -57,6 +57,12 @@ def init() -> Counters:
     )
 
 
+def by_tag(mask, warm) -> jnp.ndarray:
+    """Count ``mask`` by tag (int32 [2]: 0 entered at t >= 0, 1 warm-up); broadcasts."""
+    mask, warm = jnp.broadcast_arrays(jnp.asarray(mask, bool), jnp.asarray(warm, bool))
+    return jnp.stack([jnp.sum(mask & ~warm), jnp.sum(mask & warm)]).astype(jnp.int32)
+
+
 def lost(c: Counters) -> jnp.ndarray:
     """Lost products by tag (int32 [2])."""
     return c.lost_unpicked + c.rejected + c.overflow_lost

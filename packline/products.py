@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+from packline.metrics import by_tag
 from packline.timing import Ticks
 
 
@@ -74,8 +75,7 @@ def insert(pool: ProductPool, put, det, lane, warm):
         head=pool.head + jnp.sum(put).astype(jnp.int32),
     )
     lost = put & taken
-    over = jnp.stack([jnp.sum(lost & ~warm), jnp.sum(lost & warm)]).astype(jnp.int32)
-    return pool, over
+    return pool, by_tag(lost, warm)
 
 
 def checkout(pool: ProductPool, tick, tk: Ticks):
@@ -85,12 +85,9 @@ def checkout(pool: ProductPool, tick, tk: Ticks):
         (pool, lost): lost is int32 [2] counts by tag (index 0: t >= 0, 1: warm-up).
     """
     gone = pool.active & (tick >= pool.det + tk.checkout)
-    lost = jnp.stack([jnp.sum(gone & ~pool.warm), jnp.sum(gone & pool.warm)]).astype(jnp.int32)
-    return pool.replace(active=pool.active & ~gone), lost
+    return pool.replace(active=pool.active & ~gone), by_tag(gone, pool.warm)
 
 
 def count(pool: ProductPool) -> jnp.ndarray:
     """Products in the pool by tag, int32 [2]."""
-    return jnp.stack([jnp.sum(pool.active & ~pool.warm), jnp.sum(pool.active & pool.warm)]).astype(
-        jnp.int32
-    )
+    return by_tag(pool.active, pool.warm)

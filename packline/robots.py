@@ -19,6 +19,7 @@ from flax import struct
 from packline import boxes as bx
 from packline.belts import box_x, travel_at
 from packline.config import N_ROBOTS, EnvParams
+from packline.metrics import by_tag
 from packline.timing import Ticks
 
 FAR = 2**30
@@ -163,11 +164,11 @@ def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Tic
         bad = due & ~ok
         boxes = bx.place(boxes, hit & ok, layer)
         boxes = bx.release(boxes, hit & bad, layer)
-        tag = jnp.arange(2) == rb.hand_warm[r].astype(jnp.int32)
-        packed = packed + (tag & ok).astype(jnp.int32)
-        invalid = invalid + (tag & bad).astype(jnp.int32)
+        warm = rb.hand_warm[r]
+        packed = packed + by_tag(ok, warm)
+        invalid = invalid + by_tag(bad, warm)
         in_horizon = rb.hand_place[r] <= rb.hand_made[r] + horizon
-        committed = committed + (tag & bad & in_horizon).astype(jnp.int32)
+        committed = committed + by_tag(bad & in_horizon, warm)
         me = jnp.arange(N_ROBOTS) == r
         hand = hand & ~(me & ok)
         pending = pending | (me & bad)
@@ -212,7 +213,7 @@ def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, 
     box = jnp.sum(jnp.where(sel, boxes.index, 0))
     fix = onehot_r & found
     drop = onehot_r & ~found
-    tag = jnp.arange(2) == rb.hand_warm[r].astype(jnp.int32)
+    warm = rb.hand_warm[r]
     rb = rb.replace(
         hand_place=jnp.where(fix, when, rb.hand_place),
         hand_box=jnp.where(fix, box, rb.hand_box),
@@ -224,8 +225,8 @@ def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, 
     return (
         rb,
         boxes,
-        (tag & found & any_p).astype(jnp.int32),
-        (tag & ~found & any_p).astype(jnp.int32),
+        by_tag(found & any_p, warm),
+        by_tag(~found & any_p, warm),
     )
 
 
@@ -234,6 +235,4 @@ def count(rb: Robots) -> jnp.ndarray:
     q = rb.q_pick.shape[1]
     age = jnp.mod(jnp.arange(q)[None, :] - jnp.mod(rb.q_head, q)[:, None], q)
     live = age < (rb.q_tail - rb.q_head)[:, None]
-    held = jnp.stack([jnp.sum(rb.hand & ~rb.hand_warm), jnp.sum(rb.hand & rb.hand_warm)])
-    queued = jnp.stack([jnp.sum(live & ~rb.q_warm), jnp.sum(live & rb.q_warm)])
-    return (held + queued).astype(jnp.int32)
+    return by_tag(rb.hand, rb.hand_warm) + by_tag(live, rb.q_warm)

@@ -247,6 +247,11 @@ def trace_ticks(times_s: np.ndarray, lanes: np.ndarray, dt: float, name: str = "
     return out
 
 
+def trace_capacity(longest: int) -> int:
+    """Padded trace length per lane for ``longest`` products: a multiple of 512."""
+    return max(512, -(-longest // 512) * 512)
+
+
 def trace_scenario(
     times_s, lanes, cfg: EnvConfig, name: str = "trace", capacity: int | None = None
 ):
@@ -264,7 +269,7 @@ def trace_scenario(
     """
     per_lane = trace_ticks(times_s, lanes, cfg.dt, name)
     longest = max(len(t) for t in per_lane)
-    capacity = capacity or max(512, -(-longest // 512) * 512)
+    capacity = capacity or trace_capacity(longest)
     if capacity < longest:
         raise ValueError(f"{name}: {longest} products in one lane exceed capacity {capacity}")
     padded = np.full((2, capacity), _BIG_TICK, np.int32)
