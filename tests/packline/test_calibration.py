@@ -74,7 +74,8 @@ def test_steady_inflow_at_0998_matched(rate):
     """Steady inflow (3 % jitter), constant 0.998 x matched speed, 600 s.
 
     The box slots fall 0.2 % short of the products, so the loss sits at the 99.8 %
-    line; over three seeds the mean performance must reach it and no box may leave
+    line: over three seeds the mean performance must reach it, no seed may fall
+    under 99.75 % (about one product beyond the deficit), and no box may leave
     unfilled.
     """
     cfg = EnvConfig()
@@ -84,5 +85,6 @@ def test_steady_inflow_at_0998_matched(rate):
     for m in runs:
         assert m["lost_partial_boxes"] == 0 and m["lost_empty_boxes"] == 0
         assert m["products_detected"] == pytest.approx(2 * rate * 10, rel=0.01)
-    assert np.mean([m["performance_pct"] for m in runs]) >= 99.75
-    assert max(m["performance_pct"] for m in runs) >= 99.8
+    perf = [m["performance_pct"] for m in runs]
+    assert np.mean(perf) >= 99.8, perf
+    assert min(perf) >= 99.75, perf
