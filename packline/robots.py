@@ -109,11 +109,8 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     """Booked picks due at ``tick`` move to the robots' hands.
 
     A robot still holding a product (a re-plan ran into its next cycle) skips the
-    pick: that booking is cancelled and its product handed back to the scheduler as
-    unassigned. If the hold lasts to the cancelled cycle's place instant, the held
-    product takes over that cycle's slot and place instant, and its own re-planned
-    slot is released instead (a slot deep in the window is not left empty);
-    otherwise the cancelled cycle's slot is released.
+    pick: that booking is cancelled, its slot released and its product handed back
+    to the scheduler as unassigned.
 
     Returns:
         (robots, boxes, bounced): bounced has bool [4] and the products' detection
@@ -123,25 +120,19 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     bounce = due & rb.hand
     take = due & ~rb.hand
     box = _head(rb, rb.q_box)
-    place = _head(rb, rb.q_place)
-    made = _head(rb, rb.q_made)
-    # Hand-over: a held (re-planned) product whose hold covers the cancelled cycle's
-    # place instant takes that cycle's slot; its own re-planned slot is released.
-    hand_over = bounce & ~rb.pending & (place <= rb.hand_deadline)
-    freed = jnp.where(hand_over, rb.hand_box, box)
-    hit = bounce[:, None] & boxes.active[None, :] & (boxes.index[None, :] == freed[:, None])
+    hit = bounce[:, None] & boxes.active[None, :] & (boxes.index[None, :] == box[:, None])
     layers = params.robot_layer[:, None] == jnp.arange(2)[None, :]
     sub = jnp.sum(hit[:, :, None] & layers[:, None, :], axis=0).astype(jnp.int32)
     boxes = boxes.replace(reserved=boxes.reserved - sub)
     warm = _head(rb, rb.q_warm.astype(jnp.int32)) > 0
-    retarget = take | hand_over
+    place = _head(rb, rb.q_place)
     rb2 = rb.replace(
         hand=rb.hand | take,
-        hand_place=jnp.where(retarget, place, rb.hand_place),
-        hand_box=jnp.where(retarget, box, rb.hand_box),
+        hand_place=jnp.where(take, place, rb.hand_place),
+        hand_box=jnp.where(take, box, rb.hand_box),
         hand_warm=jnp.where(take, warm, rb.hand_warm),
         hand_deadline=jnp.where(take, place + tk.hold, rb.hand_deadline),
-        hand_made=jnp.where(retarget, made, rb.hand_made),
+        hand_made=jnp.where(take, _head(rb, rb.q_made), rb.hand_made),
         q_head=rb.q_head + due.astype(jnp.int32),
     )
     return rb2, boxes, (bounce, _head(rb, rb.q_det), _head(rb, rb.q_lane), warm)
