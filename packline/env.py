@@ -16,6 +16,7 @@ from packline import belts, delays
 from packline import boxes as bx
 from packline import metrics as mt
 from packline import observation as ob
+from packline import privileged as pv
 from packline import products as pr
 from packline import robots as rbt
 from packline import scenarios as sc
@@ -54,6 +55,21 @@ def obs_dim(params: EnvParams) -> int:
 def observe(state: EnvState, params: EnvParams) -> jnp.ndarray:
     """Flat observation float32 [history * 10], oldest frame first."""
     return state.history.reshape(-1)
+
+
+def critic_extra_dim(params: EnvParams) -> int:
+    """Length of :func:`critic_extra`."""
+    return pv.feature_count(params.cfg)
+
+
+def critic_extra(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """Privileged critic features, float32 [critic_extra_dim] (training only).
+
+    The hidden line (box fills, products, robot queues, commands in flight) and the
+    randomised scenario's next seconds of inflow: see :mod:`packline.privileged`.
+    Never part of the agent's observation.
+    """
+    return pv.features(state, ticks(params).delay_steps, params)
 
 
 def speed_of_action(action, params: EnvParams) -> jnp.ndarray:

@@ -50,6 +50,8 @@ _HELP = {
     "ent_coef": "entropy bonus coefficient",
     "max_grad_norm": "global gradient-norm clip",
     "hidden_sizes": "hidden layer widths (shared by actor and critic MLPs)",
+    "privileged_critic": "the critic also sees the env's critic_extra features (packline: "
+    "the hidden line and the scenario's next 20 s of inflow); the policy never does",
     "init_log_std": "initial log std of the Gaussian policy",
     "reward_scale": "multiply rewards by this before learning",
     "normalize_obs": "running mean/var observation normalisation",
@@ -80,6 +82,9 @@ class PPOConfig:
         total_env_steps: training length in env steps summed over environments.
         gae_lambda, discount, clip_eps, vf_coef, ent_coef, max_grad_norm: PPO.
         hidden_sizes: MLP widths of the actor and of the critic.
+        privileged_critic: asymmetric actor-critic: the critic's input is the
+            observation followed by the env's `critic_extra(state, params)`
+            (training only; the policy acts on the observation alone).
         init_log_std: initial state-independent log std of the policy.
         reward_scale: reward multiplier applied before GAE.
         normalize_rewards: divide (scaled) rewards by the running std of the
@@ -122,6 +127,7 @@ class PPOConfig:
     # Networks.
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -2.0
+    privileged_critic: bool = False
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True

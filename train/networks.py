@@ -40,32 +40,47 @@ class ActorCritic(nn.Module):
     Attributes:
         hidden_sizes: widths of the hidden layers of both MLPs.
         init_log_std: initial value of the learned log std.
+        actor_dim: if set, the actor reads only the first `actor_dim` inputs (the
+            agent's observation) and the critic all of them (an asymmetric
+            actor-critic whose critic also sees privileged features).
     """
 
     hidden_sizes: Sequence[int] = (64, 64)
     init_log_std: float = -0.5
+    actor_dim: int | None = None
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """Evaluates the policy and value heads.
 
         Args:
-            obs: float32 [..., D] normalised observations.
+            obs: float32 [..., D] normalised observations (with privileged
+                features after the first `actor_dim`, if set).
 
         Returns:
             mean: float32 [..., ACTION_DIM] Gaussian mean (not squashed).
             log_std: float32 [ACTION_DIM] state-independent log std.
             value: float32 [...] state value.
         """
-        mean = MLP(self.hidden_sizes, ACTION_DIM, out_scale=0.01, name="actor")(obs)
+        actor_obs = obs if self.actor_dim is None else obs[..., : self.actor_dim]
+        mean = MLP(self.hidden_sizes, ACTION_DIM, out_scale=0.01, name="actor")(actor_obs)
         value = MLP(self.hidden_sizes, 1, out_scale=1.0, name="critic")(obs)[..., 0]
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (ACTION_DIM,))
         return mean, log_std, value
 
 
-def make_network(hidden_sizes: Sequence[int], init_log_std: float = -0.5) -> ActorCritic:
-    """Builds the actor-critic module."""
-    return ActorCritic(hidden_sizes=tuple(hidden_sizes), init_log_std=init_log_std)
+def make_network(
+    hidden_sizes: Sequence[int], init_log_std: float = -0.5, actor_dim: int | None = None
+) -> ActorCritic:
+    """Builds the actor-critic module (see `ActorCritic` for `actor_dim`)."""
+    return ActorCritic(
+        hidden_sizes=tuple(hidden_sizes), init_log_std=init_log_std, actor_dim=actor_dim
+    )
+
+
+def actor_input_dim(params) -> int:
+    """Number of inputs the actor of `params` reads (its first layer's fan-in)."""
+    return int(params["params"]["actor"]["Dense_0"]["kernel"].shape[0])
 
 
 def init_params(network: ActorCritic, key: jax.Array, obs_dim: int):

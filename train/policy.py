@@ -3,9 +3,11 @@
 File layout (one msgpack map):
     format:  "packline.policy"
     version: FORMAT_VERSION
-    meta:    JSON string {config, env_overrides, obs_dim, hidden_sizes, shapes}
+    meta:    JSON string {config, env_overrides, obs_dim, actor_dim, hidden_sizes,
+             shapes}; obs_dim is the trainer's input size, actor_dim the
+             observation the policy acts on (smaller with a privileged critic)
     params:  flax state dict of the actor-critic parameters
-    norm:    {"count", "mean", "m2"} running observation statistics
+    norm:    {"count", "mean", "m2"} running statistics of the trainer's input
 
 `load_policy` rebuilds the network from the metadata and refuses any file whose
 format, version or array shapes do not match.
@@ -41,6 +43,8 @@ class Policy:
         obs_clip: clip of standardised observations (static).
         overrides: env options it was trained with, as sorted (key, value) pairs.
         config_json: the full training `PPOConfig` as JSON (static).
+        actor_dim: observation size D the actor reads (static); the trainer's
+            input may be longer (privileged critic features after it).
     """
 
     params: Any
@@ -50,6 +54,7 @@ class Policy:
     obs_clip: float = struct.field(pytree_node=False)
     overrides: tuple[tuple[str, Any], ...] = struct.field(pytree_node=False)
     config_json: str = struct.field(pytree_node=False)
+    actor_dim: int = struct.field(pytree_node=False, default=0)
 
     @property
     def env_overrides(self) -> dict[str, Any]:
@@ -64,7 +69,7 @@ class Policy:
     @property
     def obs_dim(self) -> int:
         """Observation size D the policy expects."""
-        return int(self.norm.mean.shape[0])
+        return self.actor_dim
 
     def act(self, obs: jnp.ndarray) -> jnp.ndarray:
         """Deterministic action; pure and jittable.
@@ -76,9 +81,18 @@ class Policy:
             float32 [] (or [...]) normalised action in [-1, 1] (clipped mean).
         """
         obs = jnp.asarray(obs, jnp.float32)
+        if obs.shape[-1] != self.actor_dim:
+            raise ValueError(f"policy expects observations of {self.actor_dim}, got {obs.shape}")
         if self.normalize_obs:
-            obs = normalize(self.norm, obs, self.obs_clip)
-        network = networks.make_network(self.hidden_sizes)
+            d = self.actor_dim
+            own = RunningNorm(count=self.norm.count, mean=self.norm.mean[:d], m2=self.norm.m2[:d])
+            obs = normalize(own, obs, self.obs_clip)
+        full = int(self.norm.mean.shape[0])
+        if full > self.actor_dim:  # the critic's inputs: unused by the actor
+            pad = jnp.zeros(obs.shape[:-1] + (full - self.actor_dim,), jnp.float32)
+            obs = jnp.concatenate([obs, pad], axis=-1)
+        actor_dim = self.actor_dim if full > self.actor_dim else None
+        network = networks.make_network(self.hidden_sizes, actor_dim=actor_dim)
         mean, _, _ = network.apply(self.params, obs)
         return networks.deterministic_action(mean[..., 0]).astype(jnp.float32)
 
@@ -93,6 +107,7 @@ def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
         obs_clip=float(config.obs_clip),
         overrides=tuple(sorted(config.env_overrides.items())),
         config_json=config.to_json(),
+        actor_dim=networks.actor_input_dim(params),
     )
 
 
@@ -114,6 +129,7 @@ def save_policy(path: str, params, normaliser: RunningNorm, config: PPOConfig) -
         "config": config.to_dict(),
         "env_overrides": config.env_overrides,
         "obs_dim": obs_dim,
+        "actor_dim": networks.actor_input_dim(params),
         "hidden_sizes": list(config.hidden_sizes),
         "shapes": serialization.to_state_dict(shapes),
     }
@@ -145,11 +161,15 @@ def load_policy(path: str) -> Policy:
         meta = json.loads(payload["meta"])
         config = PPOConfig.from_dict(meta["config"])
         obs_dim = int(meta["obs_dim"])
+        actor_dim = int(meta.get("actor_dim", obs_dim))
         raw_params, raw_norm = payload["params"], payload["norm"]
         norm_leaves = [np.asarray(raw_norm[k]) for k in ("count", "mean", "m2")]
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"policy file {path!r} is damaged ({e!r})") from e
-    network = networks.make_network(config.hidden_sizes, config.init_log_std)
+    if not 0 < actor_dim <= obs_dim:
+        raise ValueError(f"policy file {path!r}: actor_dim {actor_dim} for obs_dim {obs_dim}")
+    privileged = actor_dim if actor_dim < obs_dim else None
+    network = networks.make_network(config.hidden_sizes, config.init_log_std, privileged)
     template = jax.eval_shape(
         lambda key: networks.init_params(network, key, obs_dim), jax.random.PRNGKey(0)
     )

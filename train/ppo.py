@@ -81,9 +81,25 @@ def trace_count(env, config: PPOConfig) -> int:
     return _TRACE_COUNTS[(env, config)]
 
 
-def make_network(config: PPOConfig) -> networks.ActorCritic:
-    """The actor-critic of `config`."""
-    return networks.make_network(config.hidden_sizes, config.init_log_std)
+def input_dims(env, env_params, config: PPOConfig) -> tuple[int, int]:
+    """(observation size, trainer input size: plus the critic's privileged features).
+
+    Raises:
+        ValueError: `config.privileged_critic` with an env that has no
+            `critic_extra`.
+    """
+    obs_dim = env.obs_dim(env_params)
+    if not config.privileged_critic:
+        return obs_dim, obs_dim
+    if not hasattr(env, "critic_extra"):
+        raise ValueError(f"privileged_critic: env {env.__name__} has no critic_extra")
+    return obs_dim, obs_dim + env.critic_extra_dim(env_params)
+
+
+def make_network(config: PPOConfig, obs_dim: int | None = None) -> networks.ActorCritic:
+    """The actor-critic of `config`; its actor reads `obs_dim` inputs if privileged."""
+    actor_dim = obs_dim if config.privileged_critic else None
+    return networks.make_network(config.hidden_sizes, config.init_log_std, actor_dim)
 
 
 def make_lr_schedule(config: PPOConfig) -> optax.Schedule:
@@ -118,13 +134,15 @@ def init_train_state(config: PPOConfig, env, env_params) -> TrainState:
     """Fresh parameters, optimiser state, normaliser and N freshly reset lines."""
     key = jax.random.PRNGKey(config.seed)
     key, k_net, k_env = jax.random.split(key, 3)
-    obs_dim = env.obs_dim(env_params)
-    params = networks.init_params(make_network(config), k_net, obs_dim)
-    rollout_state = init_rollout_state(k_env, config.num_envs, env=env, env_params=env_params)
+    obs_dim, input_dim = input_dims(env, env_params, config)
+    params = networks.init_params(make_network(config, obs_dim), k_net, input_dim)
+    rollout_state = init_rollout_state(
+        k_env, config.num_envs, env=env, env_params=env_params, config=config
+    )
     return TrainState(
         params=params,
         opt_state=make_optimizer(config).init(params),
-        norm=init_norm(obs_dim),
+        norm=init_norm(input_dim),
         rollout=rollout_state,
         ret_norm=init_norm(1),
         ret_acc=jnp.zeros((config.num_envs,), jnp.float32),
@@ -270,7 +288,8 @@ def update_step(state: TrainState, env_params, *, env, config: PPOConfig):
         (next TrainState, dict of float32 [] metrics of this update).
     """
     _TRACE_COUNTS[(env, config)] += 1  # Python side effect: runs only when tracing.
-    network, optimizer = make_network(config), make_optimizer(config)
+    network = make_network(config, input_dims(env, env_params, config)[0])
+    optimizer = make_optimizer(config)
     key, k_roll, k_sgd = jax.random.split(state.key, 3)
     rollout_state, transitions, ends = rollout(
         state.params,

@@ -3,8 +3,11 @@
 The environment is any module-like object with the `packline.env` API:
 `make_params`, `reset(key, params)`, `observe(state, params)`,
 `step(state, action, params) -> (state, obs, reward, terminated, truncated, info)`
-and `obs_dim(params)`. Resets are expensive, so finished lines are reset inside a
-`lax.cond` that only runs when some line is done, each time with a fresh key.
+and `obs_dim(params)`; with `config.privileged_critic` also `critic_extra(state,
+params)`, whose features follow the observation in every vector the trainer
+stores (the actor reads only the observation part). Resets are expensive, so
+finished lines are reset inside a `lax.cond` that only runs when some line is done,
+each time with a fresh key.
 """
 
 from __future__ import annotations
@@ -108,20 +111,33 @@ def select_lines(mask: jnp.ndarray, new, old):
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def reset_lines(key: jax.Array, num_envs: int, *, env, env_params):
+def observe_lines(env_state, *, env, env_params, config) -> jnp.ndarray:
+    """Trainer input of N lines: observation [+ privileged critic features].
+
+    Returns:
+        float32 [N, D] (D = obs_dim, plus critic_extra_dim with
+        `config.privileged_critic`).
+    """
+    obs = jax.vmap(env.observe, in_axes=(0, None))(env_state, env_params)
+    if not config.privileged_critic:
+        return obs.astype(jnp.float32)
+    extra = jax.vmap(env.critic_extra, in_axes=(0, None))(env_state, env_params)
+    return jnp.concatenate([obs, extra], axis=-1).astype(jnp.float32)
+
+
+def reset_lines(key: jax.Array, num_envs: int, *, env, env_params, config):
     """Resets `num_envs` lines with independent keys.
 
     Returns:
-        (env_state with leading axis N, raw obs float32 [N, D]).
+        (env_state with leading axis N, raw trainer input float32 [N, D]).
     """
     keys = jax.random.split(key, num_envs)
     state = jax.vmap(env.reset, in_axes=(0, None))(keys, env_params)
-    obs = jax.vmap(env.observe, in_axes=(0, None))(state, env_params)
-    return state, obs
+    return state, observe_lines(state, env=env, env_params=env_params, config=config)
 
 
 def reset_done_lines(
-    key: jax.Array, env_state, obs: jnp.ndarray, done: jnp.ndarray, *, env, env_params
+    key: jax.Array, env_state, obs: jnp.ndarray, done: jnp.ndarray, *, env, env_params, config
 ):
     """Auto-reset: replaces finished lines by fresh episodes (fresh key each time).
 
@@ -134,7 +150,9 @@ def reset_done_lines(
 
     def do_reset(operands):
         key, env_state, obs, done = operands
-        fresh_state, fresh_obs = reset_lines(key, done.shape[0], env=env, env_params=env_params)
+        fresh_state, fresh_obs = reset_lines(
+            key, done.shape[0], env=env, env_params=env_params, config=config
+        )
         return select_lines(done, fresh_state, env_state), select_lines(done, fresh_obs, obs)
 
     def keep(operands):
@@ -143,9 +161,9 @@ def reset_done_lines(
     return jax.lax.cond(jnp.any(done), do_reset, keep, (key, env_state, obs, done))
 
 
-def init_rollout_state(key: jax.Array, num_envs: int, *, env, env_params) -> RolloutState:
+def init_rollout_state(key: jax.Array, num_envs: int, *, env, env_params, config) -> RolloutState:
     """Starts `num_envs` lines (all at episode start) with zero episode sums."""
-    env_state, obs = reset_lines(key, num_envs, env=env, env_params=env_params)
+    env_state, obs = reset_lines(key, num_envs, env=env, env_params=env_params, config=config)
     zeros = jnp.zeros((num_envs,), jnp.float32)
     acc = EpisodeAcc(
         ret=zeros, lost_products=zeros, lost_empty_boxes=zeros, lost_partial_boxes=zeros
@@ -215,11 +233,13 @@ def env_step(
         env.step, in_axes=(0, 0, None)
     )(carry.env_state, env_action, env_params)
     next_obs = next_obs.astype(jnp.float32)
+    if config.privileged_critic:
+        next_obs = observe_lines(env_state, env=env, env_params=env_params, config=config)
     _, _, next_value = network.apply(params, maybe_normalize(norm, next_obs, config))
     done = jnp.logical_or(terminated, truncated)
     acc, end = accumulate_episode(carry.acc, reward, info, done)
     env_state, next_obs = reset_done_lines(
-        k_reset, env_state, next_obs, done, env=env, env_params=env_params
+        k_reset, env_state, next_obs, done, env=env, env_params=env_params, config=config
     )
     transition = Transition(
         obs=obs,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import types
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +17,7 @@ from train import checkpoint, ppo
 from train.config import PPOConfig, add_config_args, config_from_args
 from train.evaluate import constant_action, evaluate
 from train.logger import read_metrics
+from train.normalize import normalize
 from train.policy import load_policy, make_policy, save_policy
 
 TINY = PPOConfig(
@@ -152,6 +154,39 @@ def test_wrong_shapes_are_refused(run_a, tmp_path):
     bigger = TINY.replace(hidden_sizes=(16, 16))
     with pytest.raises(ValueError, match="shape"):
         ppo.train(bigger, env=toy_env, resume=run_a.out_dir, save=False, progress=False)
+
+
+def test_privileged_critic_actor_reads_only_the_observation(tmp_path):
+    cfg = TINY.replace(privileged_critic=True, total_env_steps=3 * 32)
+    result = ppo.train(cfg, env=toy_env, out_dir=str(tmp_path), progress=False, tensorboard=False)
+    assert ppo.trace_count(toy_env, cfg) == 1
+    d = toy_env.obs_dim(toy_env.make_params(**cfg.env_kwargs))
+    state = result.state
+    assert state.norm.mean.shape == (d + 4,)
+    pol = load_policy(str(tmp_path / "policy.msgpack"))
+    assert pol.obs_dim == d
+    jax.tree_util.tree_map(np.testing.assert_array_equal, pol.params, state.params)
+    k_obs, k1, k2 = jax.random.split(jax.random.PRNGKey(1), 3)
+    obs = jax.random.normal(k_obs, (16, d))
+    net = ppo.make_network(cfg, d)
+    outs = []
+    for k in (k1, k2):  # two different privileged inputs beside the same observation
+        full = jnp.concatenate([obs, jax.random.normal(k, (16, 4))], axis=-1)
+        outs.append(net.apply(state.params, normalize(state.norm, full, cfg.obs_clip)))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])  # same actor output
+    assert not np.allclose(outs[0][2], outs[1][2])  # the critic reads them
+    expected = np.clip(np.asarray(outs[0][0])[:, 0], -1.0, 1.0)
+    np.testing.assert_allclose(jax.jit(jax.vmap(pol.act))(obs), expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="expects observations"):
+        pol.act(jnp.zeros((d + 4,)))
+
+
+def test_privileged_critic_needs_critic_extra():
+    bare = types.ModuleType("bare_toy")
+    for name in ("make_params", "reset", "observe", "step", "obs_dim"):
+        setattr(bare, name, getattr(toy_env, name))
+    with pytest.raises(ValueError, match="critic_extra"):
+        ppo.train(TINY.replace(privileged_critic=True), env=bare, save=False, progress=False)
 
 
 def test_config_flags_and_json():

@@ -70,6 +70,18 @@ def obs_dim(params: ToyParams) -> int:
     return params.history + 1
 
 
+def critic_extra_dim(params: ToyParams) -> int:
+    """Privileged critic features: level, phase (sin, cos) and the next target."""
+    return 4
+
+
+def critic_extra(state: ToyState, params: ToyParams) -> jnp.ndarray:
+    """float32 [4]: what the policy does not see (for the asymmetric critic)."""
+    nxt = _target(state.base, state.phase, (state.step + 1).astype(jnp.float32))
+    feats = [state.base, jnp.sin(state.phase), jnp.cos(state.phase), nxt]
+    return jnp.stack(feats).astype(jnp.float32)
+
+
 def _target(base, phase, step):
     return base + 0.3 * jnp.sin(2.0 * jnp.pi * step / PERIOD + phase)
 
