@@ -127,7 +127,7 @@ class PPOConfig:
     # Networks.
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -2.0
-    privileged_critic: bool = False
+    privileged_critic: bool = True
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True
