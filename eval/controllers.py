@@ -1,4 +1,8 @@
-"""Controller specifications of the command line: ``baseline``, ``constant[:V]``, ``rl[:PATH]``."""
+"""Controller specifications of the command line.
+
+``baseline``, ``constant[:V]``, ``rl[:PATH]``, and the clairvoyant reference
+``oracle[:LEAD_S]`` (reads the trace ahead; see :func:`packline.controllers.oracle`).
+"""
 
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ class ControllerSpec:
 
     Attributes:
         name: label in tables (``baseline``, ``constant:0.142``, ``rl:PATH``).
-        kind: ``baseline``, ``constant`` or ``rl``.
+        kind: ``baseline``, ``constant``, ``rl`` or ``oracle``.
         make: builds ``act(state, params) -> action`` for given env params.
         delta_s: default planned delay (the baseline is part of the machine: 0).
         env_overrides: env options the controller needs (a policy's training setup).
@@ -38,10 +42,11 @@ def shipped_policy_path() -> Path:
 
 
 def parse(spec: str) -> ControllerSpec:
-    """Parse ``baseline``, ``constant[:SPEED_M_PER_S]`` or ``rl[:PATH]``.
+    """Parse ``baseline``, ``constant[:SPEED_M_PER_S]``, ``rl[:PATH]`` or ``oracle[:LEAD_S]``.
 
     Raises:
-        ValueError: for an unknown controller, a bad speed or a missing policy file.
+        ValueError: for an unknown controller, a bad speed or lead, or a missing
+            policy file.
     """
     kind, _, arg = spec.partition(":")
     if kind == "baseline" and not arg:
@@ -50,9 +55,22 @@ def parse(spec: str) -> ControllerSpec:
         return _constant(arg)
     if kind == "rl":
         return _rl(Path(arg) if arg else shipped_policy_path())
+    if kind == "oracle":
+        return _oracle(arg)
     raise ValueError(
-        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S] or rl[:PATH]"
+        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], rl[:PATH] "
+        "or oracle[:LEAD_S]"
     )
+
+
+def _oracle(arg: str) -> ControllerSpec:
+    try:
+        lead = float(arg) if arg else 8.0
+    except ValueError:
+        raise ValueError(f"oracle lead {arg!r} is not a number (s)") from None
+    if not 0.0 <= lead <= 60.0:  # also refuses NaN
+        raise ValueError(f"oracle lead {lead} s is out of range [0, 60]")
+    return ControllerSpec(f"oracle:{lead:g}", "oracle", lambda p: pc.oracle(lead), 8.0, {})
 
 
 def _constant(arg: str) -> ControllerSpec:

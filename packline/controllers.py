@@ -1,8 +1,10 @@
 """Controllers industry compares against: constant speed and the rule-based baseline.
 
-Both are pure functions ``(state, params) -> action`` in [-1, 1], usable inside jit.
+All are pure functions ``(state, params) -> action`` in [-1, 1], usable inside jit.
 The rule-based baseline is part of the machine's own control system: run it with
 the planned delay at 0 (its commands execute after the control delay only).
+:func:`oracle` is no controller a machine could run: a reference that reads a
+recorded trace ahead of time, to measure what knowing the inflow is worth.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from flax import struct
 from packline.belts import box_x
 from packline.config import EnvParams, matched_speed
 from packline.env import EnvState, action_of_speed
+from packline.timing import ticks, to_ticks
 
 
 @struct.dataclass
@@ -75,6 +78,30 @@ def baseline(bp: BaselineParams | None = None):
         speed = jnp.where(
             jnp.any(critical(state, params, bp)), slow, feed_forward_speed(state, params)
         )
+        return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+
+    return act
+
+
+def oracle(lead_s: float = 8.0, width_s: float = 10.0):
+    """Clairvoyant feed-forward on a replayed trace (a reference, not a controller).
+
+    The command chosen at k executes at t = k + gamma + delta; it is the matched
+    speed for the products the trace detects in [t - lead_s - width_s / 2,
+    t - lead_s + width_s / 2), read from the recording, so with the default delays
+    and lead it knows detections up to 6 s after k. Meaningful only when
+    ``params.scenario.use_trace``.
+    """
+
+    def act(state: EnvState, params: EnvParams):
+        dt = params.cfg.dt
+        t_exec = (state.step + ticks(params).delay_steps) * params.cfg.ticks_per_step
+        hi = t_exec - to_ticks(lead_s - width_s / 2, dt)
+        lo = hi - to_ticks(width_s, dt)
+        tt = params.scenario.trace_ticks  # int32 [2, N], padded after trace_len
+        recorded = jnp.arange(tt.shape[1])[None, :] < params.scenario.trace_len[:, None]
+        count = jnp.sum(recorded & (tt >= lo) & (tt < hi))
+        speed = matched_speed(count / width_s, params)
         return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
 
     return act

@@ -51,6 +51,10 @@ def test_controller_specs():
         ec.parse("pid")
     with pytest.raises(ValueError, match="not found"):
         ec.parse("rl:/no/such/policy.msgpack")
+    assert ec.parse("oracle").name == "oracle:8" and ec.parse("oracle:6").delta_s == 8.0
+    for bad in ("oracle:soon", "oracle:-1", "oracle:nan"):
+        with pytest.raises(ValueError, match="oracle lead"):
+            ec.parse(bad)
 
 
 def test_nominal_constant_runs(tmp_path, capsys):

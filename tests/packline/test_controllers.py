@@ -1,0 +1,42 @@
+"""The reference controllers on hand-built traces: what the oracle knows, and when."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from packline import controllers, env
+from packline.config import EnvConfig
+from tests.packline.helpers import trace_params
+
+CFG = EnvConfig(warmup_s=5.0, history=5)
+
+
+def _lanes(t0, t1):
+    times = np.repeat(np.arange(0.0, 120.0, 0.5), 2)  # 2 products/s per lane
+    lanes = np.tile([0, 1], times.size // 2)
+    keep = ~((lanes == 1) & (times >= t0) & (times < t1))
+    return times[keep], lanes[keep]
+
+
+def _oracle_speed(times, lanes, step):
+    p = trace_params(times, lanes, CFG)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p).replace(step=jnp.int32(step))
+    action = jax.jit(controllers.oracle())(state, p)
+    return float(env.speed_of_action(action, p))
+
+
+def test_oracle_matches_a_steady_trace():
+    # 4 products/s, 12 per box, 0.4 m pitch: 0.1333 m/s; one product of the 10 s
+    # window more or less is 0.0033 m/s.
+    speed = _oracle_speed(*_lanes(0.0, 0.0), step=40)
+    assert abs(speed - 4.0 / 12.0 * 0.4) <= 0.0034
+
+
+def test_oracle_reads_the_trace_ahead():
+    # Lane 1 stops from t = 30 s. At k = 28 the command executes at 37 s and the
+    # oracle counts detections in [24, 34) s: it sees the stop 2 s before it happens,
+    # although both traces are identical up to then.
+    steady = _oracle_speed(*_lanes(0.0, 0.0), step=28)
+    stopped = _oracle_speed(*_lanes(30.0, 120.0), step=28)
+    assert stopped < steady - 0.01
+    assert _oracle_speed(*_lanes(60.0, 120.0), step=28) == steady  # a later stop: unseen
