@@ -5,7 +5,7 @@ full state of the line and on the randomised scenario's coming inflow (an
 input-dependent baseline: the inflow is an exogenous input, so conditioning the
 baseline on it keeps the policy gradient unbiased and removes the variance the
 unpredictable stoppages add). The policy still sees only the observation of the
-spec. Features, float32 [CRITIC_FEATURES], roughly in [-1, 1] or small counts:
+spec. Features, float32 [feature_count(cfg)], roughly in [-1, 1] or small counts:
 
 - every box in the machine, oldest first: present, position from infeed to
   checkout, bottom and top layer placed or reserved / slots, pattern (B x 5);
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from packline import delays
 from packline import scenarios as sc
 from packline.belts import box_x, product_x
-from packline.config import EnvConfig, EnvParams
+from packline.config import N_ROBOTS, EnvConfig, EnvParams
 
 FUTURE_S = 20  # seconds of coming inflow
 PRODUCT_BINS = 13  # 0.5 m bins over the product belt
@@ -38,7 +38,7 @@ def feature_count(cfg: EnvConfig) -> int:
     return (
         cfg.box_capacity * BOX_FEATURES
         + PRODUCT_BINS
-        + 8
+        + 2 * N_ROBOTS
         + cfg.max_delay_steps
         + 1
         + 4 * FUTURE_S
@@ -71,7 +71,8 @@ def _products_and_robots(pool, robots, tick, params: EnvParams) -> jnp.ndarray:
 def _commands(commands, step, delay_steps, params: EnvParams) -> jnp.ndarray:
     count = params.cfg.max_delay_steps + 1
     ahead = delays.targets(commands, step, step - 1 + delay_steps, count)
-    return 2.0 * ahead / jnp.maximum(params.v_max, 1e-6) - 1.0
+    span = jnp.maximum(params.v_max - params.v_min, 1e-6)
+    return 2.0 * (ahead - params.v_min) / span - 1.0
 
 
 def _future_inflow(inflow: sc.InflowState, tick, params: EnvParams) -> jnp.ndarray:
