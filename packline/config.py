@@ -97,8 +97,7 @@ class ScenarioParams:
         warm_rate: float32 [2] products/s of the warm-up when replaying (mean over
             the trace's first minute); ignored when randomising.
         rate_lo, rate_hi: float32 [] per-lane base rate range, products/min.
-        cv_lo, cv_hi: float32 [] range of the interarrival coefficient of variation
-            (a normal gap clipped at the minimum headway, as in the recorded traces).
+        cv_lo, cv_hi: float32 [] interarrival spread range (shifted exponential mix).
         drift_amp, osc_amp, step_amp: float32 [] maximum relative amplitudes.
         dip_depth: float32 [] maximum relative dip depth.
         stop_max_s: float32 [] longest one-lane stoppage, s.

@@ -4,9 +4,7 @@ Every episode of the randomised inflow draws, per lane, a base rate in 120-135
 products/min, a slow drift, an oscillation, sustained steps, dips and one-lane
 stoppages (up to 8 s) followed by a catch-up surge at the minimum headway. The
 rate is evaluated once per control step; interarrival gaps are drawn per arrival
-with counter-based hash noise (see :mod:`packline.rng`): a normal gap clipped at
-the minimum headway, its coefficient of variation drawn per lane in 0.15-0.35
-(the recorded traces show 0.23-0.25, with 15 % of gaps at the headway).
+with counter-based hash noise (see :mod:`packline.rng`).
 """
 
 from __future__ import annotations
@@ -18,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.scipy.stats import norm
 
 from packline import rng
 from packline.config import EnvConfig, EnvParams, default_scenario
@@ -40,7 +37,7 @@ class InflowState:
     backlog: jnp.ndarray  # float32 [2] products held back by a stoppage, to catch up
     rate: jnp.ndarray  # float32 [2] current randomised rate, products/s
     base: jnp.ndarray  # float32 [2] base rate, products/s
-    spread: jnp.ndarray  # float32 [2] interarrival coefficient of variation (before clipping)
+    spread: jnp.ndarray  # float32 [2] interarrival spread (0 steady .. 1 shifted exp.)
     wave: jnp.ndarray  # float32 [2, 2, 3] (drift, oscillation) x (amp, period s, phase)
     steps: jnp.ndarray  # float32 [2, 2, 2] (two steps) x (time s, relative size)
     dips: jnp.ndarray  # float32 [2, E, 3] (centre s, width s, depth)
@@ -137,33 +134,6 @@ def update_rate(state: InflowState, tick, params: EnvParams) -> InflowState:
     return state.replace(rate=rate_at(state, t_s, params))
 
 
-def clipped_normal_location(mean, cv, h, iterations: int = 3):
-    """Location m of a gap max(h, m (1 + cv z)), z ~ N(0, 1), whose mean is ``mean``.
-
-    Clipping at the minimum headway ``h`` lengthens the mean gap (by 2-4 % at a
-    coefficient of variation of 0.25-0.35): the location is moved down by a
-    fixed-point iteration on E[max(h, X)] = h + s (phi(a) + a Phi(a)), with
-    X ~ N(m, s), s = m cv and a = (m - h) / s, so the drawn rate is the rate
-    delivered.
-
-    Args:
-        mean: float32 [...] wanted mean gap, s.
-        cv: float32 [...] coefficient of variation before clipping.
-        h: float32 [] minimum headway, s.
-        iterations: fixed-point steps (3 leave an error under 1e-4 of the mean).
-
-    Returns:
-        float32 [...] the location m.
-    """
-    m = mean
-    for _ in range(iterations):
-        s = jnp.maximum(m * cv, 1e-6)
-        a = (m - h) / s
-        clipped_mean = h + s * (norm.pdf(a) + a * norm.cdf(a))
-        m = m - (clipped_mean - mean)
-    return m
-
-
 def _gap_ticks(state: InflowState, tick, params: EnvParams):
     """Interarrival gap after an arrival at ``tick`` in each lane.
 
@@ -180,7 +150,7 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
     u = rng.uniform(state.seed, lanes, counter)
     z = rng.normal(state.seed, lanes + 4, counter)
     mean = 1.0 / rate
-    random_gap = clipped_normal_location(mean, state.spread, h) * (1.0 + state.spread * z)
+    random_gap = mean + (mean - h) * state.spread * (-jnp.log(u) - 1.0)
     steady_jitter = jnp.where(warm, WARM_JITTER, params.scenario.cv_lo)
     steady_gap = mean * (1.0 + steady_jitter * z)
     steady = warm | params.scenario.steady

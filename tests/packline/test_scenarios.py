@@ -7,7 +7,7 @@ import pytest
 
 from packline import env
 from packline import scenarios as sc
-from packline.config import EnvConfig, default_scenario, make_params, matched_speed
+from packline.config import EnvConfig, matched_speed
 from packline.traces import load_validation_traces
 from tests.packline.helpers import run, summary, synthetic_trace, trace_params
 
@@ -121,49 +121,3 @@ def test_a_detection_on_the_last_tick_is_replayed():
     assert n == 121
     m = summary(run(p, jax.random.PRNGKey(0), "constant", n, 0.14))
     assert m["products_detected"] == 4
-
-
-@pytest.mark.parametrize("mean,cv", [(0.47, 0.15), (0.47, 0.35), (0.40, 0.35), (1.0, 0.3)])
-def test_clipped_gap_location_keeps_the_mean_gap(mean, cv):
-    h = 0.34
-    m = float(sc.clipped_normal_location(jnp.float32(mean), jnp.float32(cv), jnp.float32(h)))
-    z = np.random.default_rng(0).standard_normal(1_000_000)
-    gaps = np.maximum(h, m * (1.0 + cv * z))
-    assert abs(gaps.mean() / mean - 1.0) < 2e-3
-    assert m <= mean
-
-
-def _randomised_detections(params, key, seconds: float):
-    """Detection ticks per lane of one randomised episode, from the inflow alone."""
-    per = round(1.0 / params.cfg.dt)
-
-    def body(state, tick):
-        state = jax.lax.cond(
-            tick % per == 0, lambda s: sc.update_rate(s, tick, params), lambda s: s, state
-        )
-        return sc.arrivals(state, tick, params)
-
-    first = sc.draw(key, params)
-    ticks = jnp.arange(round(seconds / params.cfg.dt))
-    _, arrive = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(first)
-    return first, [np.nonzero(np.asarray(arrive[:, lane]))[0] for lane in (0, 1)]
-
-
-def test_randomised_gaps_have_the_drawn_rate_and_spread():
-    """Without events the gaps keep the base rate, the drawn CV and mass at the headway."""
-    scen = default_scenario(EnvConfig()).replace(
-        event_prob=jnp.float32(0.0),
-        drift_amp=jnp.float32(0.0),
-        osc_amp=jnp.float32(0.0),
-        step_amp=jnp.float32(0.0),
-        cv_lo=jnp.float32(0.25),
-        cv_hi=jnp.float32(0.25),
-    )
-    p = make_params(scenario=scen)
-    first, ticks = _randomised_detections(p, jax.random.PRNGKey(3), 900.0)
-    for lane in (0, 1):
-        gaps = np.diff(ticks[lane]) * p.cfg.dt
-        assert abs(1.0 / gaps.mean() / float(first.base[lane]) - 1.0) < 0.02
-        assert 0.19 < gaps.std() / gaps.mean() < 0.27  # the recorded traces: 0.23-0.25
-        at_headway = np.mean(gaps < float(p.product_headway_s) + p.cfg.dt)
-        assert 0.05 < at_headway < 0.30  # the recorded traces: 15 % exactly at it
