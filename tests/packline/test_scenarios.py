@@ -7,7 +7,7 @@ import pytest
 
 from packline import env
 from packline import scenarios as sc
-from packline.config import EnvConfig, matched_speed
+from packline.config import EnvConfig, default_scenario, make_params, matched_speed
 from packline.traces import load_validation_traces
 from tests.packline.helpers import run, summary, synthetic_trace, trace_params
 
@@ -121,3 +121,41 @@ def test_a_detection_on_the_last_tick_is_replayed():
     assert n == 121
     m = summary(run(p, jax.random.PRNGKey(0), "constant", n, 0.14))
     assert m["products_detected"] == 4
+
+
+def _randomised_detections(params, key, seconds: float):
+    """Detection ticks per lane of one randomised episode, from the inflow alone."""
+    per = round(1.0 / params.cfg.dt)
+
+    def body(state, tick):
+        state = jax.lax.cond(
+            tick % per == 0, lambda s: sc.update_rate(s, tick, params), lambda s: s, state
+        )
+        return sc.arrivals(state, tick, params)
+
+    first = sc.draw(key, params)
+    ticks = jnp.arange(round(seconds / params.cfg.dt))
+    _, arrive = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(first)
+    return first, [np.nonzero(np.asarray(arrive[:, lane]))[0] for lane in (0, 1)]
+
+
+def test_randomised_gaps_keep_the_drawn_rate_and_spread():
+    """Without events the gaps keep the base rate; their CV is spread (m - h) / m."""
+    scen = default_scenario(EnvConfig()).replace(
+        event_prob=jnp.float32(0.0),
+        drift_amp=jnp.float32(0.0),
+        osc_amp=jnp.float32(0.0),
+        step_amp=jnp.float32(0.0),
+        cv_lo=jnp.float32(0.35),
+        cv_hi=jnp.float32(0.35),
+    )
+    p = make_params(scenario=scen)
+    first, ticks = _randomised_detections(p, jax.random.PRNGKey(3), 900.0)
+    h = float(p.product_headway_s)
+    for lane in (0, 1):
+        gaps = np.diff(ticks[lane]) * p.cfg.dt
+        mean = 1.0 / float(first.base[lane])
+        assert abs(gaps.mean() / mean - 1.0) < 0.02
+        expected_cv = 0.35 * (mean - h) / mean  # 0.09-0.10: smoother than the traces' 0.24
+        assert abs(gaps.std() / gaps.mean() - expected_cv) < 0.03
+        assert gaps.min() >= h - p.cfg.dt
