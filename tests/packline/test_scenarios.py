@@ -125,7 +125,7 @@ def test_a_detection_on_the_last_tick_is_replayed():
 
 def _randomised_detections(params, key, seconds: float):
     """Detection ticks per lane of one randomised episode, from the inflow alone."""
-    per = round(1.0 / params.cfg.dt)
+    per = params.cfg.ticks_per_step  # the rate is re-evaluated at control instants, as in env
 
     def body(state, tick):
         state = jax.lax.cond(
@@ -156,6 +156,6 @@ def test_randomised_gaps_keep_the_drawn_rate_and_spread():
         gaps = np.diff(ticks[lane]) * p.cfg.dt
         mean = 1.0 / float(first.base[lane])
         assert abs(gaps.mean() / mean - 1.0) < 0.02
-        expected_cv = 0.35 * (mean - h) / mean  # 0.09-0.10: smoother than the traces' 0.24
+        expected_cv = 0.35 * (mean - h) / mean  # 0.08-0.10: smoother than the traces' 0.24
         assert abs(gaps.std() / gaps.mean() - expected_cv) < 0.03
         assert gaps.min() >= h - p.cfg.dt
