@@ -89,7 +89,8 @@ def oracle(lead_s: float = 8.0, width_s: float = 10.0):
     The command chosen at k executes at t = k + gamma + delta; it is the matched
     speed for the products the trace detects in [t - lead_s - width_s / 2,
     t - lead_s + width_s / 2), read from the recording, so with the default delays
-    and lead it knows detections up to 6 s after k. Meaningful only when
+    and lead it knows detections up to 6 s after k; the part of that window before
+    t = 0 is counted at the steady warm-up's rate. Meaningful only when
     ``params.scenario.use_trace``.
     """
 
@@ -100,7 +101,10 @@ def oracle(lead_s: float = 8.0, width_s: float = 10.0):
         lo = hi - to_ticks(width_s, dt)
         tt = params.scenario.trace_ticks  # int32 [2, N], padded after trace_len
         recorded = jnp.arange(tt.shape[1])[None, :] < params.scenario.trace_len[:, None]
-        count = jnp.sum(recorded & (tt >= lo) & (tt < hi))
+        count = jnp.sum(recorded & (tt >= lo) & (tt < hi)).astype(jnp.float32)
+        # Before t = 0 the line ran the steady warm-up, not the trace: count it at its rate.
+        warm_s = jnp.clip(jnp.minimum(hi, 0) - lo, 0, hi - lo).astype(jnp.float32) * dt
+        count = count + jnp.sum(state.inflow.warm_rate) * warm_s
         speed = matched_speed(count / width_s, params)
         return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
 

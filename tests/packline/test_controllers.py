@@ -18,10 +18,10 @@ def _lanes(t0, t1):
     return times[keep], lanes[keep]
 
 
-def _oracle_speed(times, lanes, step):
+def _oracle_speed(times, lanes, step, lead_s=8.0):
     p = trace_params(times, lanes, CFG)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0), p).replace(step=jnp.int32(step))
-    action = jax.jit(controllers.oracle())(state, p)
+    action = jax.jit(controllers.oracle(lead_s))(state, p)
     return float(env.speed_of_action(action, p))
 
 
@@ -40,3 +40,12 @@ def test_oracle_reads_the_trace_ahead():
     stopped = _oracle_speed(*_lanes(30.0, 120.0), step=28)
     assert stopped < steady - 0.01
     assert _oracle_speed(*_lanes(60.0, 120.0), step=28) == steady  # a later stop: unseen
+
+
+def test_oracle_counts_the_warm_up_before_t0():
+    # At k = 0 the default window is [-4, 6) s and the lead-14 one [-10, 0) s: the
+    # part before t = 0 is the steady warm-up (here 4 products/s, as the trace),
+    # not an empty stretch of the recording that would halve or stop the belt.
+    matched = 4.0 / 12.0 * 0.4
+    assert abs(_oracle_speed(*_lanes(0.0, 0.0), step=0) - matched) <= 0.0034
+    assert abs(_oracle_speed(*_lanes(0.0, 0.0), step=0, lead_s=14.0) - matched) <= 1e-5
