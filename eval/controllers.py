@@ -94,7 +94,7 @@ def _rl(path: Path) -> ControllerSpec:
 
     def make(params):
         def act(state, p):
-            return policy.act(env.observe(state, p))
+            return policy.act(env.observe(state, p), p)
 
         return act
 

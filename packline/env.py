@@ -82,6 +82,26 @@ def action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
     return 2.0 * (speed - params.v_min) / jnp.maximum(params.v_max - params.v_min, 1e-9) - 1.0
 
 
+def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
+    """The action of the matched speed for the inflow the observation measured.
+
+    Reads the newest frame's two inflow features (products/min of the last 10 s)
+    back from [-1, 1]; a prior a policy may act around (see ``PPOConfig.ff_prior``).
+
+    Args:
+        obs: float32 [..., D] flat observations, D >= ``obs_dim(params)`` (any
+            extra trailing inputs are ignored).
+        params: machine parameters.
+
+    Returns:
+        float32 [...] action in [-1, 1].
+    """
+    newest = (params.cfg.history - 1) * N_FEATURES
+    rate = (obs[..., newest + 2 : newest + 4] + 1.0) * 0.5 * params.inflow_hi  # per min
+    speed = matched_speed(jnp.sum(rate, axis=-1) / 60.0, params)
+    return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+
+
 def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     """One simulation tick (``i`` ticks after the control instant)."""
     pool, rb, boxes, inflow, c, arrived = carry

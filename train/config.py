@@ -52,6 +52,8 @@ _HELP = {
     "hidden_sizes": "hidden layer widths (shared by actor and critic MLPs)",
     "privileged_critic": "the critic also sees the env's critic_extra features (packline: "
     "the hidden line and the scenario's next 20 s of inflow); the policy never does",
+    "ff_prior": "the actor's mean is the env's feed_forward_action of the observation "
+    "(packline: the matched speed of the measured inflow) plus the MLP's output",
     "init_log_std": "initial log std of the Gaussian policy",
     "reward_scale": "multiply rewards by this before learning",
     "normalize_obs": "running mean/var observation normalisation",
@@ -85,6 +87,10 @@ class PPOConfig:
         privileged_critic: asymmetric actor-critic: the critic's input is the
             observation followed by the env's `critic_extra(state, params)`
             (training only; the policy acts on the observation alone).
+        ff_prior: residual policy: the Gaussian is over the action minus the
+            env's `feed_forward_action(raw obs, params)`, so the untrained actor
+            (mean near 0) starts as that feed-forward; the env receives
+            clip(prior + sample, -1, 1).
         init_log_std: initial state-independent log std of the policy.
         reward_scale: reward multiplier applied before GAE.
         normalize_rewards: divide (scaled) rewards by the running std of the
@@ -128,6 +134,7 @@ class PPOConfig:
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -2.0
     privileged_critic: bool = True
+    ff_prior: bool = False
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True

@@ -45,6 +45,8 @@ class Policy:
         config_json: the full training `PPOConfig` as JSON (static).
         actor_dim: observation size D the actor reads (static); the trainer's
             input may be longer (privileged critic features after it).
+        ff_prior: the action is packline's feed-forward action of the
+            observation plus the actor's mean (static; see `PPOConfig.ff_prior`).
     """
 
     params: Any
@@ -55,6 +57,7 @@ class Policy:
     overrides: tuple[tuple[str, Any], ...] = struct.field(pytree_node=False)
     config_json: str = struct.field(pytree_node=False)
     actor_dim: int = struct.field(pytree_node=False, default=0)
+    ff_prior: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def env_overrides(self) -> dict[str, Any]:
@@ -71,11 +74,13 @@ class Policy:
         """Observation size D the policy expects."""
         return self.actor_dim
 
-    def act(self, obs: jnp.ndarray) -> jnp.ndarray:
+    def act(self, obs: jnp.ndarray, env_params=None) -> jnp.ndarray:
         """Deterministic action; pure and jittable.
 
         Args:
             obs: float32 [D] (or [..., D]) raw env observation.
+            env_params: the line's `EnvParams`; required by an `ff_prior` policy
+                (its feed-forward reads the machine's speeds and pitch).
 
         Returns:
             float32 [] (or [...]) normalised action in [-1, 1] (clipped mean).
@@ -83,6 +88,9 @@ class Policy:
         obs = jnp.asarray(obs, jnp.float32)
         if obs.shape[-1] != self.actor_dim:
             raise ValueError(f"policy expects observations of {self.actor_dim}, got {obs.shape}")
+        if self.ff_prior and env_params is None:
+            raise ValueError("an ff_prior policy needs the env params to act")
+        raw = obs
         if self.normalize_obs:
             d = self.actor_dim
             own = RunningNorm(count=self.norm.count, mean=self.norm.mean[:d], m2=self.norm.m2[:d])
@@ -94,7 +102,12 @@ class Policy:
         actor_dim = self.actor_dim if full > self.actor_dim else None
         network = networks.make_network(self.hidden_sizes, actor_dim=actor_dim)
         mean, _, _ = network.apply(self.params, obs)
-        return networks.deterministic_action(mean[..., 0]).astype(jnp.float32)
+        mean = mean[..., 0]
+        if self.ff_prior:
+            from packline.env import feed_forward_action  # the one env with a prior
+
+            mean = mean + feed_forward_action(raw, env_params)
+        return networks.deterministic_action(mean).astype(jnp.float32)
 
 
 def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
@@ -108,6 +121,7 @@ def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
         overrides=tuple(sorted(config.env_overrides.items())),
         config_json=config.to_json(),
         actor_dim=networks.actor_input_dim(params),
+        ff_prior=bool(config.ff_prior),
     )
 
 

@@ -86,9 +86,11 @@ def input_dims(env, env_params, config: PPOConfig) -> tuple[int, int]:
 
     Raises:
         ValueError: `config.privileged_critic` with an env that has no
-            `critic_extra`.
+            `critic_extra`, or `config.ff_prior` without `feed_forward_action`.
     """
     obs_dim = env.obs_dim(env_params)
+    if config.ff_prior and not hasattr(env, "feed_forward_action"):
+        raise ValueError(f"ff_prior: env {env.__name__} has no feed_forward_action")
     if not config.privileged_critic:
         return obs_dim, obs_dim
     if not hasattr(env, "critic_extra"):

@@ -178,6 +178,14 @@ def maybe_normalize(norm: RunningNorm, obs: jnp.ndarray, config) -> jnp.ndarray:
     return obs.astype(jnp.float32)
 
 
+def prior_action(raw_obs: jnp.ndarray, env, env_params, config) -> jnp.ndarray:
+    """The action the policy's Gaussian is centred around: float32 [N] (0 without
+    `config.ff_prior`, else the env's `feed_forward_action` of the raw input)."""
+    if not config.ff_prior:
+        return jnp.zeros(raw_obs.shape[:-1], jnp.float32)
+    return env.feed_forward_action(raw_obs, env_params).astype(jnp.float32)
+
+
 def accumulate_episode(acc: EpisodeAcc, reward, info, done) -> tuple[EpisodeAcc, EpisodeEnd]:
     """Adds a step to the episode sums; emits and clears those of finished lines.
 
@@ -228,7 +236,7 @@ def env_step(
     obs = maybe_normalize(norm, carry.obs, config)
     mean, log_std, value = network.apply(params, obs)
     action, log_prob = networks.sample_action(k_act, mean, log_std)
-    env_action = jnp.clip(action[..., 0], -1.0, 1.0)
+    env_action = jnp.clip(action[..., 0] + prior_action(carry.obs, env, env_params, config), -1, 1)
     env_state, next_obs, reward, terminated, truncated, info = jax.vmap(
         env.step, in_axes=(0, 0, None)
     )(carry.env_state, env_action, env_params)

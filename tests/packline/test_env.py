@@ -121,3 +121,20 @@ def test_bad_params_refused():
         env.make_params(delta_s=20.0)
     with pytest.raises(ValueError, match="whole multiple"):
         EnvConfig(dt=0.03)
+
+
+def test_feed_forward_action_reads_the_measured_inflow(params):
+    # The prior of an ff_prior policy, read off the flat observation, is the
+    # baseline's feed-forward (matched speed of the last 10 s of detections).
+    from packline import controllers
+
+    state = jax.jit(env.reset)(jax.random.PRNGKey(11), params)
+    step, ff = jax.jit(env.step), jax.jit(env.feed_forward_action)
+    for _ in range(12):
+        state, obs, *_ = step(state, jnp.float32(0.0), params)
+        speed = jnp.clip(controllers.feed_forward_speed(state, params), params.v_min, params.v_max)
+        want = env.action_of_speed(speed, params)
+        np.testing.assert_allclose(ff(obs, params), want, atol=1e-5)
+        extra = jnp.concatenate([obs, jnp.ones((7,))])  # trailing critic inputs are ignored
+        np.testing.assert_allclose(ff(extra, params), want, atol=1e-5)
+    assert ff(obs[None].repeat(3, 0), params).shape == (3,)

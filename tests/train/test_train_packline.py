@@ -37,7 +37,7 @@ def test_short_training_beats_nominal_speed():
     params = penv.make_params(**cfg.env_kwargs)
     keys = jax.random.split(jax.random.PRNGKey(20240), 16)  # 16 fixed scenarios
     policy = make_policy(result.state.params, result.state.norm, cfg)
-    trained = evaluate(penv, params, policy.act, keys, EPISODE_S)
+    trained = evaluate(penv, params, lambda obs: policy.act(obs, params), keys, EPISODE_S)
     nominal = evaluate(penv, params, constant_action(NOMINAL_ACTION), keys, EPISODE_S)
     print(
         f"mean return trained {trained['return'].mean():.1f} "

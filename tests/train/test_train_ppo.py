@@ -17,7 +17,7 @@ from train import checkpoint, ppo
 from train.config import PPOConfig, add_config_args, config_from_args
 from train.evaluate import constant_action, evaluate
 from train.logger import read_metrics
-from train.normalize import normalize
+from train.normalize import init_norm, normalize
 from train.policy import load_policy, make_policy, save_policy
 
 TINY = PPOConfig(
@@ -187,6 +187,32 @@ def test_privileged_critic_needs_critic_extra():
         setattr(bare, name, getattr(toy_env, name))
     with pytest.raises(ValueError, match="critic_extra"):
         ppo.train(TINY.replace(privileged_critic=True), env=bare, save=False, progress=False)
+
+
+def test_ff_prior_needs_feed_forward_action():
+    with pytest.raises(ValueError, match="feed_forward_action"):
+        ppo.train(TINY.replace(ff_prior=True), env=toy_env, save=False, progress=False)
+
+
+def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
+    penv = pytest.importorskip("packline.env")
+    from packline.config import EnvConfig
+
+    cfg = PPOConfig(ff_prior=True, privileged_critic=False, hidden_sizes=(8,), history=3)
+    p = penv.make_params(EnvConfig(history=3), **cfg.env_kwargs)
+    d = penv.obs_dim(p)
+    params = ppo.networks.init_params(ppo.make_network(cfg, d), jax.random.PRNGKey(0), d)
+    norm = init_norm(d)
+    path = save_policy(str(tmp_path / "ff.msgpack"), params, norm, cfg)
+    pol = load_policy(path)
+    assert pol.ff_prior
+    obs = jax.random.uniform(jax.random.PRNGKey(2), (5, d), minval=-1.0, maxval=1.0)
+    mean = ppo.make_network(cfg, d).apply(params, normalize(norm, obs, cfg.obs_clip))[0][:, 0]
+    want = np.clip(np.asarray(mean + penv.feed_forward_action(obs, p)), -1.0, 1.0)
+    np.testing.assert_allclose(pol.act(obs, p), want, rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(mean)).max() > 0  # the prior is added to a real output
+    with pytest.raises(ValueError, match="env params"):
+        pol.act(obs)
 
 
 def test_config_flags_and_json():
