@@ -1,6 +1,6 @@
 """Controller specifications of the command line.
 
-``baseline``, ``constant[:V]``, ``rl[:PATH]``, and the clairvoyant reference
+``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]``, and the clairvoyant reference
 ``oracle[:LEAD_S]`` (reads the trace ahead; see :func:`packline.controllers.oracle`).
 """
 
@@ -23,7 +23,7 @@ class ControllerSpec:
 
     Attributes:
         name: label in tables (``baseline``, ``constant:0.142``, ``rl:PATH``).
-        kind: ``baseline``, ``constant``, ``rl`` or ``oracle``.
+        kind: ``baseline``, ``constant``, ``feedforward``, ``rl`` or ``oracle``.
         make: builds ``act(state, params) -> action`` for given env params.
         delta_s: default planned delay (the baseline is part of the machine: 0).
         env_overrides: env options the controller needs (a policy's training setup).
@@ -42,7 +42,10 @@ def shipped_policy_path() -> Path:
 
 
 def parse(spec: str) -> ControllerSpec:
-    """Parse ``baseline``, ``constant[:SPEED_M_PER_S]``, ``rl[:PATH]`` or ``oracle[:LEAD_S]``.
+    """Parse ``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]`` or ``oracle[:LEAD_S]``.
+
+    ``feedforward`` is the baseline's feed-forward without its slow-down, run with
+    the planned delay: what the agent's inflow feature alone gives.
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
@@ -53,13 +56,15 @@ def parse(spec: str) -> ControllerSpec:
         return ControllerSpec("baseline", "baseline", lambda p: pc.baseline(), 0.0, {})
     if kind == "constant":
         return _constant(arg)
+    if kind == "feedforward" and not arg:
+        return ControllerSpec("feedforward", "feedforward", lambda p: pc.feed_forward(), 8.0, {})
     if kind == "rl":
         return _rl(Path(arg) if arg else shipped_policy_path())
     if kind == "oracle":
         return _oracle(arg)
     raise ValueError(
-        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], rl[:PATH] "
-        "or oracle[:LEAD_S]"
+        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], feedforward, "
+        "rl[:PATH] or oracle[:LEAD_S]"
     )
 
 

@@ -1,4 +1,4 @@
-"""Controllers industry compares against: constant speed and the rule-based baseline.
+"""Controllers industry compares against: constant speed, feed-forward, the baseline.
 
 All are pure functions ``(state, params) -> action`` in [-1, 1], usable inside jit.
 The rule-based baseline is part of the machine's own control system: run it with
@@ -40,6 +40,21 @@ def feed_forward_speed(state: EnvState, params: EnvParams) -> jnp.ndarray:
     """Boxes needed per second for the inflow of the last window, times the pitch."""
     rate = jnp.sum(state.buckets) / params.cfg.inflow_window_s
     return matched_speed(rate, params)
+
+
+def feed_forward():
+    """The baseline's feed-forward alone: the matched speed of the last 10 s of inflow.
+
+    Run with the planned delay, it acts on what the agent's observation holds (the
+    inflow feature) and nothing else; on a trace it equals ``oracle(lead_s=14)``
+    once the window has left the warm-up.
+    """
+
+    def act(state: EnvState, params: EnvParams):
+        speed = jnp.clip(feed_forward_speed(state, params), params.v_min, params.v_max)
+        return action_of_speed(speed, params)
+
+    return act
 
 
 def critical(state: EnvState, params: EnvParams, bp: BaselineParams) -> jnp.ndarray:

@@ -47,8 +47,10 @@ def test_controller_specs():
     assert ec.parse("constant:0.15").name == "constant:0.15"
     with pytest.raises(ValueError, match="not a number"):
         ec.parse("constant:fast")
-    with pytest.raises(ValueError, match="unknown controller"):
-        ec.parse("pid")
+    assert ec.parse("feedforward").delta_s == 8.0  # acts with the planned delay, as rl
+    for bad in ("pid", "feedforward:2"):
+        with pytest.raises(ValueError, match="unknown controller"):
+            ec.parse(bad)
     with pytest.raises(ValueError, match="not found"):
         ec.parse("rl:/no/such/policy.msgpack")
     assert ec.parse("oracle").name == "oracle:8" and ec.parse("oracle:6").delta_s == 8.0

@@ -49,3 +49,21 @@ def test_oracle_counts_the_warm_up_before_t0():
     matched = 4.0 / 12.0 * 0.4
     assert abs(_oracle_speed(*_lanes(0.0, 0.0), step=0) - matched) <= 0.0034
     assert abs(_oracle_speed(*_lanes(0.0, 0.0), step=0, lead_s=14.0) - matched) <= 1e-5
+
+
+def test_feed_forward_equals_the_lead_14_oracle_after_the_warm_up():
+    # Both command the matched speed of the detections in [k - 10, k): the
+    # feed-forward from its measured buckets, the oracle from the recording.
+    times, lanes = _lanes(30.0, 38.0)  # lane 1 stops for 8 s
+    p = trace_params(times, lanes, CFG)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
+    ff, oracle = jax.jit(controllers.feed_forward()), jax.jit(controllers.oracle(14.0))
+    step = jax.jit(env.step)
+    speeds = []
+    for k in range(45):
+        a = ff(state, p)
+        if k >= 10:
+            assert float(a) == float(oracle(state, p)), k
+        speeds.append(float(env.speed_of_action(a, p)))
+        state, *_ = step(state, a, p)
+    assert min(speeds[31:45]) < speeds[29] - 0.02  # it follows the stop once it is measured
