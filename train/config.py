@@ -12,7 +12,7 @@ import json
 from typing import Any
 
 # Environment options that a trained policy must be evaluated with.
-ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history")
+ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s")
 
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
@@ -29,6 +29,7 @@ _HELP = {
     "delta_s": "planned delay delta [s]",
     "obs_matching": "feed back the observation predicted for k + gamma + delta",
     "history": "steps of feature history in the observation",
+    "inflow_window_s": "window of the observation's inflow feature [s] (the spec: 10)",
     "episode_s": "episode length [simulated s]",
     "mu_prod": "reward weight of a lost product",
     "mu_box": "reward weight of a lost empty box",
@@ -72,7 +73,8 @@ class PPOConfig:
     """Every PPO hyper-parameter plus the environment options.
 
     Attributes:
-        gamma_s, delta_s, obs_matching, history, episode_s: environment options,
+        gamma_s, delta_s, obs_matching, history, inflow_window_s, episode_s:
+            environment options,
             passed to `env.make_params`.
         mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
         seed: PRNG seed.
@@ -107,6 +109,7 @@ class PPOConfig:
     delta_s: float = 8.0
     obs_matching: bool = True
     history: int = 30
+    inflow_window_s: float = 10.0
     episode_s: float = 1800.0
     mu_prod: float = 1.0
     mu_box: float = 5.0

@@ -49,13 +49,14 @@ def make_params(
     mu_box=1.0,
     mu_partial=1.0,
     zeta=0.0,
+    inflow_window_s=10.0,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
-    The reward weights of the packaging line are accepted (the trainer passes
-    them) and ignored: the toy task has its own tracking reward.
+    The reward weights and the inflow window of the packaging line are accepted
+    (the trainer passes them) and ignored: the toy task has its own tracking reward.
     """
-    del mu_prod, mu_box, mu_partial, zeta
+    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),
