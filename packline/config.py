@@ -180,6 +180,13 @@ def matched_speed(products_per_s, params: EnvParams):
     return products_per_s / (2.0 * params.slots_per_layer) * params.box_pitch
 
 
+# ScenarioParams fields that make_params accepts as overrides (the randomisation).
+SCENARIO_RANGES = (
+    "rate_lo", "rate_hi", "cv_lo", "cv_hi", "drift_amp", "osc_amp", "step_amp",
+    "dip_depth", "stop_max_s", "event_prob",
+)  # fmt: skip
+
+
 def default_scenario(cfg: EnvConfig) -> ScenarioParams:
     """Randomised inflow of the reference line (no trace)."""
     f = jnp.float32
@@ -241,7 +248,8 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
         cfg: static configuration; ``EnvConfig()`` by default. Static fields may also
             be given as overrides (``dt=0.025``, ``history=30``).
         scenario: inflow source; randomised by default.
-        **overrides: any field of :class:`EnvParams` (floats, arrays) or EnvConfig.
+        **overrides: any field of :class:`EnvParams` (floats, arrays) or EnvConfig,
+            or a randomisation range of :class:`ScenarioParams` (``SCENARIO_RANGES``).
 
     Returns:
         EnvParams.
@@ -254,6 +262,11 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
     cfg_over = {k: overrides.pop(k) for k in list(overrides) if k in cfg_fields}
     if cfg_over:
         cfg = dataclasses.replace(cfg, **cfg_over)
+    scenario = scenario or default_scenario(cfg)
+    sc_over = {k: overrides.pop(k) for k in list(overrides) if k in SCENARIO_RANGES}
+    if sc_over:
+        cast = {k: jnp.asarray(v, getattr(scenario, k).dtype) for k, v in sc_over.items()}
+        scenario = scenario.replace(**cast)
     values = {k: jnp.float32(v) for k, v in _FLOAT_FIELDS.items()}
     values.update(
         robot_x=jnp.array([2.5, 3.7, 4.9, 6.1], jnp.float32),
@@ -266,7 +279,7 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
         if k not in values:
             raise ValueError(f"unknown machine parameter {k!r}")
         values[k] = jnp.asarray(v, dtype=values[k].dtype)
-    params = EnvParams(cfg=cfg, scenario=scenario or default_scenario(cfg), **values)
+    params = EnvParams(cfg=cfg, scenario=scenario, **values)
     validate(params)
     return params
 
@@ -284,6 +297,8 @@ def validate(params: EnvParams) -> None:
         raise ValueError(f"gamma + delta = {d} steps exceeds max_delay_steps={cfg.max_delay_steps}")
     if float(params.v_max) * cfg.dt >= float(params.box_pitch):
         raise ValueError("v_max * dt must be below the box pitch (one box per tick at most)")
+    if not 0.0 <= float(params.scenario.event_prob) <= 1.0:
+        raise ValueError(f"event_prob {float(params.scenario.event_prob)} is not in [0, 1]")
     if float(params.product_headway_s) <= cfg.dt:
         raise ValueError("the product headway must exceed one tick (one product per lane a tick)")
     span = (float(params.box_checkout_x) - float(params.box_infeed_x)) / float(params.box_pitch)

@@ -14,6 +14,8 @@ from typing import Any
 # Environment options that a trained policy must be evaluated with.
 ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s")
 
+# Randomised-scenario options of the training environment (traces ignore them).
+SCENARIO_KEYS = ("event_prob",)
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -31,6 +33,8 @@ _HELP = {
     "history": "steps of feature history in the observation",
     "inflow_window_s": "window of the observation's inflow feature [s] (the spec: 10)",
     "episode_s": "episode length [simulated s]",
+    "event_prob": "probability of each of the randomised scenario's dip and stoppage "
+    "slots (8 per lane and kind; 0.5: about 8 stoppages per 1800-s episode)",
     "mu_prod": "reward weight of a lost product",
     "mu_box": "reward weight of a lost empty box",
     "mu_partial": "reward weight of a lost partly filled box",
@@ -77,6 +81,7 @@ class PPOConfig:
             environment options,
             passed to `env.make_params`.
         mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
+        event_prob: how often the randomised training scenarios dip and stop.
         seed: PRNG seed.
         num_envs: parallel environments N.
         rollout_len: time steps T per environment per update (batch = N * T).
@@ -111,6 +116,7 @@ class PPOConfig:
     history: int = 30
     inflow_window_s: float = 10.0
     episode_s: float = 1800.0
+    event_prob: float = 0.5
     mu_prod: float = 1.0
     mu_box: float = 5.0
     mu_partial: float = 5.0
@@ -179,7 +185,8 @@ class PPOConfig:
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for `env.make_params`."""
-        return {k: getattr(self, k) for k in (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, "episode_s")}
+        keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *SCENARIO_KEYS, "episode_s")
+        return {k: getattr(self, k) for k in keys}
 
     @property
     def env_overrides(self) -> dict[str, Any]:

@@ -159,3 +159,20 @@ def test_randomised_gaps_keep_the_drawn_rate_and_spread():
         expected_cv = 0.35 * (mean - h) / mean  # 0.08-0.10: smoother than the traces' 0.24
         assert abs(gaps.std() / gaps.mean() - expected_cv) < 0.03
         assert gaps.min() >= h - p.cfg.dt
+
+
+def test_event_prob_sets_how_often_lanes_stop():
+    # 8 stoppage slots per lane: event_prob 0.5 draws about 8 stoppages per episode
+    # over both lanes, 0.1 about 1.6, 0 none; a probability outside [0, 1] is refused.
+    def stops(prob):
+        p = make_params(event_prob=prob)
+        keys = jax.random.split(jax.random.PRNGKey(5), 200)
+        draws = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))(keys, p)
+        return float(jnp.mean(jnp.sum(draws.stop_start < 2**29, axis=(1, 2))))
+
+    assert make_params(event_prob=0.1).scenario.event_prob.dtype == jnp.float32
+    assert stops(0.5) == pytest.approx(8.0, abs=0.6)
+    assert stops(0.1) == pytest.approx(1.6, abs=0.4)
+    assert stops(0.0) == 0.0
+    with pytest.raises(ValueError, match="event_prob"):
+        make_params(event_prob=1.5)

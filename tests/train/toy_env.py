@@ -50,13 +50,15 @@ def make_params(
     mu_partial=1.0,
     zeta=0.0,
     inflow_window_s=10.0,
+    event_prob=0.5,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
-    The reward weights and the inflow window of the packaging line are accepted
-    (the trainer passes them) and ignored: the toy task has its own tracking reward.
+    The reward weights, inflow window and scenario options of the packaging line
+    are accepted (the trainer passes them) and ignored: the toy task has its own
+    tracking reward.
     """
-    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s
+    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),
