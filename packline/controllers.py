@@ -43,7 +43,7 @@ def feed_forward_speed(state: EnvState, params: EnvParams) -> jnp.ndarray:
 
 
 def feed_forward():
-    """The baseline's feed-forward alone: the matched speed of the last 10 s of inflow.
+    """The baseline's feed-forward alone: the matched speed of the inflow window's count.
 
     Run with the planned delay, it acts on what the agent's observation holds (the
     inflow feature) and nothing else; on a trace it equals ``oracle(lead_s=14)``

@@ -85,8 +85,9 @@ def action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
 def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
     """The action of the matched speed for the inflow the observation measured.
 
-    Reads the newest frame's two inflow features (products/min of the last 10 s)
-    back from [-1, 1]; a prior a policy may act around (see ``PPOConfig.ff_prior``).
+    Reads the newest frame's two inflow features (products/min over the inflow
+    window, 10 s by default) back from [-1, 1]; a prior a policy may act around
+    (see ``PPOConfig.ff_prior``).
 
     Args:
         obs: float32 [..., D] flat observations, D >= ``obs_dim(params)`` (any

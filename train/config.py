@@ -78,8 +78,7 @@ class PPOConfig:
 
     Attributes:
         gamma_s, delta_s, obs_matching, history, inflow_window_s, episode_s:
-            environment options,
-            passed to `env.make_params`.
+            environment options, passed to `env.make_params`.
         mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
         event_prob: how often the randomised training scenarios dip and stop.
         seed: PRNG seed.
