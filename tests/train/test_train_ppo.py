@@ -194,6 +194,17 @@ def test_ff_prior_needs_feed_forward_action():
         ppo.train(TINY.replace(ff_prior=True), env=toy_env, save=False, progress=False)
 
 
+def test_rollout_centres_actions_on_the_prior_only_with_ff_prior():
+    from train import rollout
+
+    prior_env = types.SimpleNamespace(feed_forward_action=lambda obs, p: obs[..., 0] * 0.5)
+    obs = jnp.array([[0.4, 9.0], [-1.0, 9.0]])
+    off = rollout.prior_action(obs, prior_env, None, TINY)
+    on = rollout.prior_action(obs, prior_env, None, TINY.replace(ff_prior=True))
+    np.testing.assert_array_equal(off, [0.0, 0.0])
+    np.testing.assert_allclose(on, [0.2, -0.5])
+
+
 def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
     penv = pytest.importorskip("packline.env")
     from packline.config import EnvConfig
