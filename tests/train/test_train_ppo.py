@@ -83,7 +83,8 @@ def test_policy_roundtrip_identical_actions(run_a, tmp_path):
     assert os.path.getsize(path) < 50_000
     pol = load_policy(path)
     jax.tree_util.tree_map(np.testing.assert_array_equal, pol.params, state.params)
-    assert pol.env_overrides == {"gamma_s": 1.0, "delta_s": 8.0, "obs_matching": True, "history": 4}
+    want = {"gamma_s": 1.0, "delta_s": 8.0, "obs_matching": True, "history": 4}
+    assert pol.env_overrides == {**want, "inflow_window_s": 10.0}
     obs = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (32, pol.obs_dim))
     a = jax.jit(jax.vmap(pol.act))(obs)
     assert a.dtype == jnp.float32 and a.shape == (32,)
