@@ -82,6 +82,11 @@ def action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
     return 2.0 * (speed - params.v_min) / jnp.maximum(params.v_max - params.v_min, 1e-9) - 1.0
 
 
+def clipped_action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
+    """The action of ``speed`` held to the belt's range [v_min, v_max] (a rule's command)."""
+    return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+
+
 def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
     """The action of the matched speed for the inflow the observation measured.
 
@@ -99,8 +104,7 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
     """
     newest = (params.cfg.history - 1) * N_FEATURES
     rate = (obs[..., newest + 2 : newest + 4] + 1.0) * 0.5 * params.inflow_hi  # per min
-    speed = matched_speed(jnp.sum(rate, axis=-1) / 60.0, params)
-    return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+    return clipped_action_of_speed(matched_speed(jnp.sum(rate, axis=-1) / 60.0, params), params)
 
 
 def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
