@@ -1,7 +1,7 @@
 """Controller specifications of the command line.
 
 ``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]``, and the clairvoyant reference
-``oracle[:LEAD_S]`` (reads the trace ahead; see :func:`packline.controllers.oracle`).
+``oracle[:LEAD_S[:FACTOR]]`` (reads the trace ahead; see :func:`packline.controllers.oracle`).
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ def shipped_policy_path() -> Path:
 
 
 def parse(spec: str) -> ControllerSpec:
-    """Parse ``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]`` or ``oracle[:LEAD_S]``.
+    """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]``,
+    or ``oracle[:LEAD_S[:FACTOR]]``.
 
     ``feedforward`` is the baseline's feed-forward without its slow-down, run with
     the planned delay: what the agent's inflow feature alone gives.
@@ -64,18 +65,26 @@ def parse(spec: str) -> ControllerSpec:
         return _oracle(arg)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], feedforward, "
-        "rl[:PATH] or oracle[:LEAD_S]"
+        "rl[:PATH] or oracle[:LEAD_S[:FACTOR]]"
     )
 
 
 def _oracle(arg: str) -> ControllerSpec:
+    lead_arg, _, factor_arg = arg.partition(":")
     try:
-        lead = float(arg) if arg else 8.0
+        lead = float(lead_arg) if lead_arg else 8.0
     except ValueError:
-        raise ValueError(f"oracle lead {arg!r} is not a number (s)") from None
+        raise ValueError(f"oracle lead {lead_arg!r} is not a number (s)") from None
     if not 0.0 <= lead <= 60.0:  # also refuses NaN
         raise ValueError(f"oracle lead {lead} s is out of range [0, 60]")
-    return ControllerSpec(f"oracle:{lead:g}", "oracle", lambda p: pc.oracle(lead), 8.0, {})
+    try:
+        factor = float(factor_arg) if factor_arg else 1.0
+    except ValueError:
+        raise ValueError(f"oracle speed factor {factor_arg!r} is not a number") from None
+    if not 0.5 <= factor <= 1.5:  # also refuses NaN
+        raise ValueError(f"oracle speed factor {factor} is out of range [0.5, 1.5]")
+    name = f"oracle:{lead:g}" + (f":{factor:g}" if factor_arg else "")
+    return ControllerSpec(name, "oracle", lambda p: pc.oracle(lead, factor=factor), 8.0, {})
 
 
 def _constant(arg: str) -> ControllerSpec:

@@ -2,7 +2,7 @@
 
 Usage:
     python -m eval.run --controller {baseline | constant[:SPEED] | feedforward | rl[:PATH]
-                                     | oracle[:LEAD]}
+                                     | oracle[:LEAD[:FACTOR]]}
         [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N]
         [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
 
@@ -32,8 +32,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         default="baseline",
-        help="baseline | constant[:SPEED_M_PER_S] | feedforward | rl[:PATH] | oracle[:LEAD_S] "
-        "(a clairvoyant reference that reads the trace ahead) (default baseline)",
+        help="baseline | constant[:SPEED_M_PER_S] | feedforward | rl[:PATH] | "
+        "oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
+        "FACTOR scales its speed) (default baseline)",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     p.add_argument("--gamma", type=float, default=None, help="control delay [s] (default 1)")

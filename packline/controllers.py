@@ -14,7 +14,7 @@ from flax import struct
 
 from packline.belts import box_x
 from packline.config import EnvParams, matched_speed
-from packline.env import EnvState, action_of_speed
+from packline.env import EnvState, action_of_speed, clipped_action_of_speed
 from packline.timing import ticks, to_ticks
 
 
@@ -51,8 +51,7 @@ def feed_forward():
     """
 
     def act(state: EnvState, params: EnvParams):
-        speed = jnp.clip(feed_forward_speed(state, params), params.v_min, params.v_max)
-        return action_of_speed(speed, params)
+        return clipped_action_of_speed(feed_forward_speed(state, params), params)
 
     return act
 
@@ -93,19 +92,20 @@ def baseline(bp: BaselineParams | None = None):
         speed = jnp.where(
             jnp.any(critical(state, params, bp)), slow, feed_forward_speed(state, params)
         )
-        return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+        return clipped_action_of_speed(speed, params)
 
     return act
 
 
-def oracle(lead_s: float = 8.0, width_s: float = 10.0):
+def oracle(lead_s: float = 8.0, width_s: float = 10.0, factor: float = 1.0):
     """Clairvoyant feed-forward on a replayed trace (a reference, not a controller).
 
     The command chosen at k executes at t = k + gamma + delta; it is the matched
     speed for the products the trace detects in [t - lead_s - width_s / 2,
     t - lead_s + width_s / 2), read from the recording, so with the default delays
     and lead it knows detections up to 6 s after k; the part of that window before
-    t = 0 is counted at the steady warm-up's rate. Meaningful only when
+    t = 0 is counted at the steady warm-up's rate. ``factor`` scales the speed (the
+    spec's steady-inflow check runs at 0.998 x matched). Meaningful only when
     ``params.scenario.use_trace``.
     """
 
@@ -120,7 +120,7 @@ def oracle(lead_s: float = 8.0, width_s: float = 10.0):
         # Before t = 0 the line ran the steady warm-up, not the trace: count it at its rate.
         warm_s = jnp.clip(jnp.minimum(hi, 0) - lo, 0, hi - lo).astype(jnp.float32) * dt
         count = count + jnp.sum(state.inflow.warm_rate) * warm_s
-        speed = matched_speed(count / width_s, params)
-        return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+        speed = factor * matched_speed(count / width_s, params)
+        return clipped_action_of_speed(speed, params)
 
     return act

@@ -57,6 +57,10 @@ def test_controller_specs():
     for bad in ("oracle:soon", "oracle:-1", "oracle:nan"):
         with pytest.raises(ValueError, match="oracle lead"):
             ec.parse(bad)
+    assert ec.parse("oracle:6:0.999").name == "oracle:6:0.999"
+    for bad in ("oracle:6:slow", "oracle:6:0", "oracle:8:nan"):
+        with pytest.raises(ValueError, match="oracle speed factor"):
+            ec.parse(bad)
 
 
 def test_nominal_constant_runs(tmp_path, capsys):

@@ -18,10 +18,10 @@ def _lanes(t0, t1):
     return times[keep], lanes[keep]
 
 
-def _oracle_speed(times, lanes, step, lead_s=8.0):
+def _oracle_speed(times, lanes, step, lead_s=8.0, factor=1.0):
     p = trace_params(times, lanes, CFG)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0), p).replace(step=jnp.int32(step))
-    action = jax.jit(controllers.oracle(lead_s))(state, p)
+    action = jax.jit(controllers.oracle(lead_s, factor=factor))(state, p)
     return float(env.speed_of_action(action, p))
 
 
@@ -30,6 +30,12 @@ def test_oracle_matches_a_steady_trace():
     # window more or less is 0.0033 m/s.
     speed = _oracle_speed(*_lanes(0.0, 0.0), step=40)
     assert abs(speed - 4.0 / 12.0 * 0.4) <= 0.0034
+
+
+def test_oracle_speed_factor_scales_its_command():
+    steady = _oracle_speed(*_lanes(0.0, 0.0), step=40)
+    slow = _oracle_speed(*_lanes(0.0, 0.0), step=40, factor=0.9)
+    assert abs(slow - 0.9 * steady) <= 1e-6
 
 
 def test_oracle_reads_the_trace_ahead():
