@@ -16,6 +16,8 @@ ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history", "inflow_wi
 
 # Randomised-scenario options of the training environment (traces ignore them).
 SCENARIO_KEYS = ("event_prob",)
+# Simulation tick of the training lines (a policy is evaluated at the evaluator's tick).
+TRAIN_SIM_KEYS = ("dt",)
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -33,6 +35,9 @@ _HELP = {
     "history": "steps of feature history in the observation",
     "inflow_window_s": "window of the observation's inflow feature [s] (the spec: 10)",
     "episode_s": "episode length [simulated s]",
+    "dt": "simulation tick of the training lines [s]; a policy is evaluated at the "
+    "evaluator's tick (eval.run --dt, 0.05 by default), so a coarser training tick trades "
+    "fidelity for speed",
     "event_prob": "probability of each of the randomised scenario's dip and stoppage "
     "slots (8 per lane and kind; 0.5: about 8 stoppages per 1800-s episode)",
     "mu_prod": "reward weight of a lost product",
@@ -81,6 +86,7 @@ class PPOConfig:
             environment options, passed to `env.make_params`.
         mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
         event_prob: how often the randomised training scenarios dip and stop.
+        dt: simulation tick of the training lines (not an evaluation option).
         seed: PRNG seed.
         num_envs: parallel environments N.
         rollout_len: time steps T per environment per update (batch = N * T).
@@ -116,6 +122,7 @@ class PPOConfig:
     inflow_window_s: float = 10.0
     episode_s: float = 1800.0
     event_prob: float = 0.5
+    dt: float = 0.05
     mu_prod: float = 1.0
     mu_box: float = 5.0
     mu_partial: float = 5.0
@@ -184,7 +191,7 @@ class PPOConfig:
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for `env.make_params`."""
-        keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *SCENARIO_KEYS, "episode_s")
+        keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *SCENARIO_KEYS, *TRAIN_SIM_KEYS, "episode_s")
         return {k: getattr(self, k) for k in keys}
 
     @property

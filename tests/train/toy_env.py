@@ -51,14 +51,15 @@ def make_params(
     zeta=0.0,
     inflow_window_s=10.0,
     event_prob=0.5,
+    dt=0.05,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
-    The reward weights, inflow window and scenario options of the packaging line
+    The reward weights, inflow window, scenario options and tick of the packaging line
     are accepted (the trainer passes them) and ignored: the toy task has its own
     tracking reward.
     """
-    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob
+    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob, dt
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),
