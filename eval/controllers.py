@@ -69,20 +69,21 @@ def parse(spec: str) -> ControllerSpec:
     )
 
 
+def _number(text: str, default: float, lo: float, hi: float, what: str) -> float:
+    """``text`` as a float in [lo, hi] (``default`` when empty); ValueError naming ``what``."""
+    try:
+        x = float(text) if text else default
+    except ValueError:
+        raise ValueError(f"{what} {text!r} is not a number") from None
+    if not lo <= x <= hi:  # also refuses NaN
+        raise ValueError(f"{what} {x:g} is out of range [{lo:g}, {hi:g}]")
+    return x
+
+
 def _oracle(arg: str) -> ControllerSpec:
     lead_arg, _, factor_arg = arg.partition(":")
-    try:
-        lead = float(lead_arg) if lead_arg else 8.0
-    except ValueError:
-        raise ValueError(f"oracle lead {lead_arg!r} is not a number (s)") from None
-    if not 0.0 <= lead <= 60.0:  # also refuses NaN
-        raise ValueError(f"oracle lead {lead} s is out of range [0, 60]")
-    try:
-        factor = float(factor_arg) if factor_arg else 1.0
-    except ValueError:
-        raise ValueError(f"oracle speed factor {factor_arg!r} is not a number") from None
-    if not 0.5 <= factor <= 1.5:  # also refuses NaN
-        raise ValueError(f"oracle speed factor {factor} is out of range [0.5, 1.5]")
+    lead = _number(lead_arg, 8.0, 0.0, 60.0, "oracle lead [s]")
+    factor = _number(factor_arg, 1.0, 0.5, 1.5, "oracle speed factor")
     name = f"oracle:{lead:g}" + (f":{factor:g}" if factor_arg else "")
     return ControllerSpec(name, "oracle", lambda p: pc.oracle(lead, factor=factor), 8.0, {})
 
@@ -90,12 +91,7 @@ def _oracle(arg: str) -> ControllerSpec:
 def _constant(arg: str) -> ControllerSpec:
     if not arg:
         return ControllerSpec("constant", "constant", lambda p: pc.constant(p.v_nominal), 8.0, {})
-    try:
-        speed = float(arg)
-    except ValueError:
-        raise ValueError(f"constant speed {arg!r} is not a number (m/s)") from None
-    if not 0.0 <= speed <= 10.0 or speed != speed:
-        raise ValueError(f"constant speed {speed} m/s is out of range")
+    speed = _number(arg, 0.0, 0.0, 10.0, "constant speed [m/s]")
     return ControllerSpec(f"constant:{speed:g}", "constant", lambda p: pc.constant(speed), 8.0, {})
 
 
