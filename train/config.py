@@ -14,10 +14,9 @@ from typing import Any
 # Environment options that a trained policy must be evaluated with.
 ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s")
 
-# Randomised-scenario options of the training environment (traces ignore them).
-SCENARIO_KEYS = ("event_prob",)
-# Simulation tick of the training lines (a policy is evaluated at the evaluator's tick).
-TRAIN_SIM_KEYS = ("dt",)
+# Options of the training lines alone: how often the randomised scenarios dip and stop
+# (traces ignore it) and the simulation tick (a policy runs at the evaluator's tick).
+TRAINING_ONLY_KEYS = ("event_prob", "dt")
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -191,7 +190,7 @@ class PPOConfig:
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for `env.make_params`."""
-        keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *SCENARIO_KEYS, *TRAIN_SIM_KEYS, "episode_s")
+        keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *TRAINING_ONLY_KEYS, "episode_s")
         return {k: getattr(self, k) for k in keys}
 
     @property

@@ -259,10 +259,11 @@ def test_config_flags_and_json():
     cfg = config_from_args(args)
     assert cfg.inflow_window_s == 2.0 and cfg.env_overrides["inflow_window_s"] == 2.0
     penv = pytest.importorskip("packline.env")
-    assert penv.make_params(**cfg.env_kwargs).cfg.inflow_steps == 2
+    train_cfg = penv.make_params(**cfg.env_kwargs).cfg
+    assert train_cfg.inflow_steps == 2
     # The training tick sets the training lines' tick only: a policy is evaluated at
     # the evaluator's tick, so it is no env override.
-    assert penv.make_params(**cfg.env_kwargs).cfg.dt == 0.1 and "dt" not in cfg.env_overrides
+    assert train_cfg.dt == 0.1 and "dt" not in cfg.env_overrides
     assert (cfg.gamma_s, cfg.delta_s, cfg.history, cfg.obs_matching) == (2.0, 0.0, 5, False)
     assert cfg.hidden_sizes == (16, 16) and cfg.total_env_steps == 1024 and cfg.seed == 7
     assert cfg.num_envs == PPOConfig().num_envs  # flags not given keep the base
