@@ -1,7 +1,8 @@
 """Controller specifications of the command line.
 
-``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]``, and the clairvoyant reference
-``oracle[:LEAD_S[:FACTOR]]`` (reads the trace ahead; see :func:`packline.controllers.oracle`).
+``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``, ``rl[:PATH]``, and the clairvoyant
+reference ``oracle[:LEAD_S[:FACTOR]]`` (reads the trace ahead; see
+:func:`packline.controllers.oracle`).
 """
 
 from __future__ import annotations
@@ -42,11 +43,13 @@ def shipped_policy_path() -> Path:
 
 
 def parse(spec: str) -> ControllerSpec:
-    """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward``, ``rl[:PATH]``,
-    or ``oracle[:LEAD_S[:FACTOR]]``.
+    """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``,
+    ``rl[:PATH]``, or ``oracle[:LEAD_S[:FACTOR]]``.
 
     ``feedforward`` is the baseline's feed-forward without its slow-down, run with
     the planned delay: what the agent's inflow feature alone gives.
+    ``feedforward:WINDOW_S`` counts only the newest WINDOW_S seconds of the line's
+    detections (whole control steps, at most the 10-s inflow window).
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
@@ -57,14 +60,15 @@ def parse(spec: str) -> ControllerSpec:
         return ControllerSpec("baseline", "baseline", lambda p: pc.baseline(), 0.0, {})
     if kind == "constant":
         return _constant(arg)
-    if kind == "feedforward" and not arg:
-        return ControllerSpec("feedforward", "feedforward", lambda p: pc.feed_forward(), 8.0, {})
+    if kind == "feedforward":
+        return _feed_forward(arg)
     if kind == "rl":
         return _rl(Path(arg) if arg else shipped_policy_path())
     if kind == "oracle":
         return _oracle(arg)
     raise ValueError(
-        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], feedforward, "
+        f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
+        "feedforward[:WINDOW_S], "
         "rl[:PATH] or oracle[:LEAD_S[:FACTOR]]"
     )
 
@@ -86,6 +90,16 @@ def _oracle(arg: str) -> ControllerSpec:
     factor = _number(factor_arg, 1.0, 0.5, 1.5, "oracle speed factor")
     name = f"oracle:{lead:g}" + (f":{factor:g}" if factor_arg else "")
     return ControllerSpec(name, "oracle", lambda p: pc.oracle(lead, factor=factor), 8.0, {})
+
+
+def _feed_forward(arg: str) -> ControllerSpec:
+    if not arg:
+        return ControllerSpec("feedforward", "feedforward", lambda p: pc.feed_forward(), 8.0, {})
+    window = _number(arg, 0.0, 0.0, 60.0, "feed-forward window [s]")
+    # Whether the window is whole control steps of the inflow window is checked per params.
+    return ControllerSpec(
+        f"feedforward:{window:g}", "feedforward", lambda p: pc.feed_forward(window), 8.0, {}
+    )
 
 
 def _constant(arg: str) -> ControllerSpec:

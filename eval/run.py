@@ -1,7 +1,7 @@
 """Replay recorded traces with a controller and print the paper's Table I.
 
 Usage:
-    python -m eval.run --controller {baseline | constant[:SPEED] | feedforward | rl[:PATH]
+    python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | rl[:PATH]
                                      | oracle[:LEAD[:FACTOR]]}
         [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N]
         [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
@@ -32,7 +32,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         default="baseline",
-        help="baseline | constant[:SPEED_M_PER_S] | feedforward | rl[:PATH] | "
+        help="baseline | constant[:SPEED_M_PER_S] | feedforward[:WINDOW_S] | rl[:PATH] | "
         "oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
         "FACTOR scales its speed) (default baseline)",
     )

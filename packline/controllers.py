@@ -36,22 +36,53 @@ def constant(speed):
     return act
 
 
-def feed_forward_speed(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """Boxes needed per second for the inflow of the last window, times the pitch."""
-    rate = jnp.sum(state.buckets) / params.cfg.inflow_window_s
+def feed_forward_speed(state: EnvState, params: EnvParams, window_steps: int | None = None):
+    """Boxes needed per second for the inflow of the last window, times the pitch.
+
+    Args:
+        state: the line at control step k.
+        params: machine parameters.
+        window_steps: static int, how many of the newest per-step detection buckets
+            to count (1 .. ``params.cfg.inflow_steps``); None counts them all (the
+            inflow window, 10 s by default).
+
+    Returns:
+        float32 [] speed, m/s, not held to the belt's range.
+    """
+    w = params.cfg.inflow_steps if window_steps is None else window_steps
+    rate = jnp.sum(state.buckets[-w:]) / (w * params.cfg.control_s)
     return matched_speed(rate, params)
 
 
-def feed_forward():
+def window_steps_of(window_s: float, params: EnvParams) -> int:
+    """``window_s`` as whole control steps within the measured inflow window.
+
+    Raises:
+        ValueError: if it is not a whole number of control steps in 1 ..
+            ``params.cfg.inflow_steps``.
+    """
+    n = round(window_s / params.cfg.control_s)
+    if abs(n * params.cfg.control_s - window_s) > 1e-6 or not 1 <= n <= params.cfg.inflow_steps:
+        raise ValueError(
+            f"feed-forward window {window_s:g} s is not a whole number of control steps "
+            f"({params.cfg.control_s:g} s) between 1 and {params.cfg.inflow_steps}"
+        )
+    return n
+
+
+def feed_forward(window_s: float | None = None):
     """The baseline's feed-forward alone: the matched speed of the inflow window's count.
 
     Run with the planned delay, it acts on what the agent's observation holds (the
     inflow feature) and nothing else; on a trace it equals ``oracle(lead_s=14)``
-    once the window has left the warm-up.
+    once the window has left the warm-up. ``window_s`` counts only the newest
+    seconds of the line's own per-second detections instead (more than the
+    agent's 10-s feature tells): it equals ``oracle(9 + window_s / 2, window_s)``.
     """
 
     def act(state: EnvState, params: EnvParams):
-        return clipped_action_of_speed(feed_forward_speed(state, params), params)
+        w = None if window_s is None else window_steps_of(window_s, params)
+        return clipped_action_of_speed(feed_forward_speed(state, params, w), params)
 
     return act
 

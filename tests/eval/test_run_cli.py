@@ -48,8 +48,11 @@ def test_controller_specs():
     with pytest.raises(ValueError, match="not a number"):
         ec.parse("constant:fast")
     assert ec.parse("feedforward").delta_s == 8.0  # acts with the planned delay, as rl
-    for bad in ("pid", "feedforward:2"):
-        with pytest.raises(ValueError, match="unknown controller"):
+    with pytest.raises(ValueError, match="unknown controller"):
+        ec.parse("pid")
+    assert ec.parse("feedforward:3").name == "feedforward:3"
+    for bad in ("feedforward:soon", "feedforward:-1"):
+        with pytest.raises(ValueError, match="feed-forward window"):
             ec.parse(bad)
     with pytest.raises(ValueError, match="not found"):
         ec.parse("rl:/no/such/policy.msgpack")
@@ -61,6 +64,15 @@ def test_controller_specs():
     for bad in ("oracle:6:slow", "oracle:6:0", "oracle:8:nan"):
         with pytest.raises(ValueError, match="oracle speed factor"):
             ec.parse(bad)
+
+
+def test_feed_forward_window_must_be_whole_steps_of_the_inflow_window(tmp_path, capsys):
+    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(100))
+    trace = _write(tmp_path / "tiny.csv", "time_s,lane\n" + times + "\n")
+    for bad in ("feedforward:2.5", "feedforward:11"):
+        argv = ["--controller", bad, "--trace", trace, "--no-progress", "--repeats", "0"]
+        assert er.main(argv) == 2
+        assert "whole number of control steps" in capsys.readouterr().err
 
 
 def test_nominal_constant_runs(tmp_path, capsys):

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from packline import controllers, env
 from packline.config import EnvConfig
@@ -73,3 +74,33 @@ def test_feed_forward_equals_the_lead_14_oracle_after_the_warm_up():
         speeds.append(float(env.speed_of_action(a, p)))
         state, *_ = step(state, a, p)
     assert min(speeds[31:45]) < speeds[29] - 0.02  # it follows the stop once it is measured
+
+
+def test_short_window_feed_forward_equals_its_causal_oracle():
+    # The newest 3 s of detections, [k - 3, k): the oracle whose window ends at k
+    # (lead 9 + 1.5 s, width 3 s) reads the same products from the recording.
+    times, lanes = _lanes(30.0, 38.0)
+    p = trace_params(times, lanes, CFG)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
+    ff = jax.jit(controllers.feed_forward(3.0))
+    oracle = jax.jit(controllers.oracle(10.5, width_s=3.0))
+    step = jax.jit(env.step)
+    speeds = []
+    for k in range(45):
+        a = ff(state, p)
+        if k >= 3:
+            assert float(a) == float(oracle(state, p)), k
+        speeds.append(float(env.speed_of_action(a, p)))
+        state, *_ = step(state, a, p)
+    # Half the inflow from the stop: it halves the speed within 3 s, where the 10-s
+    # window takes 10.
+    assert abs(speeds[34] - 0.5 * speeds[29]) <= 1e-6
+
+
+def test_feed_forward_window_is_whole_steps_of_the_inflow_window():
+    p = trace_params(*_lanes(0.0, 0.0), CFG)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
+    assert controllers.window_steps_of(10.0, p) == p.cfg.inflow_steps
+    for bad in (0.0, 2.5, 11.0):
+        with pytest.raises(ValueError, match="whole number of control steps"):
+            controllers.feed_forward(bad)(state, p)
