@@ -54,7 +54,7 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(paths):
+def load_traces(paths):
     """Traces from files (or the packaged validation set); exit 2 on a bad file."""
     try:
         if paths:
@@ -77,7 +77,7 @@ def _overrides(args, spec: ec.ControllerSpec) -> dict:
 def evaluate(args) -> tuple[list[dict], dict, list]:
     """Run every trace; return rows, summary and the logs."""
     spec = ec.parse(args.controller)
-    traces = _load(args.trace)
+    traces = load_traces(args.trace)
     over = _overrides(args, spec)
     history = int(over.pop("history", EnvConfig.history))
     cfg = EnvConfig(dt=args.dt, history=history)
@@ -106,9 +106,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             **res.metrics,
         )
         row.update(tables.constraint_checks(row, float(params.a_max)))
-        row["constraints_met"] = all(
-            row[k] for k in ("performance_ok", "no_empty_boxes", "no_partial_boxes", "accel_ok")
-        )
+        row["constraints_met"] = all(row[k] for k in tables.CHECKS)
         if row["products_detected"] != len(trace):
             raise SystemExit(
                 f"internal error: {trace.name} replayed {row['products_detected']} "

@@ -83,14 +83,15 @@ def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
         summary, logs = runner(params, n, key)
         jax.block_until_ready(summary)
         times.append(time.perf_counter() - t0)
-    metrics = {k: _py(v) for k, v in summary.items()}
+    metrics = {k: to_python(v) for k, v in summary.items()}
     metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n
     metrics["replayed_s"] = n * params.cfg.control_s
     log = {k: np.asarray(v)[:n] for k, v in logs.items()}
     return RunResult(metrics, log)
 
 
-def _py(v):
+def to_python(v):
+    """A scalar array as int (integer or bool dtype) or float; NaN as None."""
     v = np.asarray(v)
     if v.dtype.kind in "iub":
         return int(v)

@@ -7,6 +7,9 @@ import statistics
 
 PERF_MIN = 99.8
 
+# The four constraints of one scenario, as ``constraint_checks`` names them.
+CHECKS = ("performance_ok", "no_empty_boxes", "no_partial_boxes", "accel_ok")
+
 # (field, label, format) of the printed table.
 COLUMNS = (
     ("performance_pct", "perf %", "{:.2f}"),
@@ -48,7 +51,7 @@ def summarise(rows: list[dict]) -> dict:
         out[key] = {"mean": statistics.fmean(vals), "std": std}
     out["products_lost_total"] = sum(r["products_lost"] for r in rows)
     out["all_constraints_met"] = all(r["constraints_met"] for r in rows)
-    for check in ("performance_ok", "no_empty_boxes", "no_partial_boxes", "accel_ok"):
+    for check in CHECKS:
         out[f"{check}_count"] = sum(bool(r[check]) for r in rows)
     out["scenarios"] = len(rows)
     return out

@@ -1,0 +1,289 @@
+"""Sweep machine parameters: every grid point on every trace, vmapped in one compiled run.
+
+Usage:
+    python -m eval.sweeps --controller CONTROLLER --set NAME=V1,V2,... [--set ...]
+        [--trace FILE ...] [--dt S] [--seed N] [--chunk LINES] [--json OUT]
+        [--plot PNG] [--no-progress]
+
+Each ``--set`` names an array-valued machine parameter (``delta_s``, ``gamma_s``,
+``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`); the
+grid is the product of their values. Every (grid point, trace) pair is one line:
+the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped
+replay, so the whole sweep compiles once. A line's metrics equal those of
+``python -m eval.run`` with the same options and seed. Without ``--trace`` the
+seven validation traces shipped with the package are run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from eval import controllers as ec
+from eval import runs, tables
+from eval.run import load_traces
+from packline import env
+from packline import metrics as mt
+from packline import scenarios as sc
+from packline.config import SCENARIO_RANGES, EnvConfig
+
+
+def parse_set(text: str) -> tuple[str, list[float]]:
+    """``NAME=V1,V2,...`` as (name, values); ValueError naming what is wrong."""
+    name, eq, values = text.partition("=")
+    name = name.strip()
+    if not eq or not name or not values.strip():
+        raise ValueError(f"--set {text!r}: expected NAME=V1,V2,...")
+    if name in {f.name for f in dataclasses.fields(EnvConfig)}:
+        raise ValueError(
+            f"--set {name}: a static setting (it fixes shapes or the tick), not an array "
+            "parameter; run eval.run once per value instead"
+        )
+    if name in SCENARIO_RANGES:
+        raise ValueError(f"--set {name}: a randomisation range, without effect on a trace")
+    scalars = sweepable()
+    if name not in scalars:
+        shape = getattr(_reference(), name, None)
+        if shape is not None:
+            raise ValueError(f"--set {name}: an array of shape {jnp.shape(shape)}, not a scalar")
+        raise ValueError(f"--set {name}: unknown machine parameter; one of {', '.join(scalars)}")
+    try:
+        out = [float(v) for v in values.split(",")]
+    except ValueError:
+        raise ValueError(f"--set {name}: {values!r} is not a list of numbers") from None
+    if not all(np.isfinite(out)):
+        raise ValueError(f"--set {name}: every value must be finite, got {values!r}")
+    kind = jnp.asarray(getattr(_reference(), name)).dtype.kind
+    if kind == "b" and not set(out) <= {0.0, 1.0}:
+        raise ValueError(f"--set {name}: a flag, 0 or 1, got {values!r}")
+    if kind in "iu" and any(v != round(v) for v in out):
+        raise ValueError(f"--set {name}: a whole number, got {values!r}")
+    return name, out
+
+
+@functools.cache
+def _reference():
+    """The reference machine's parameters (what a sweep's names and types are read from)."""
+    return env.make_params()
+
+
+@functools.cache
+def sweepable() -> tuple[str, ...]:
+    """The scalar array fields of :class:`EnvParams`: what ``--set`` may name."""
+    p = _reference()
+    skip = ("cfg", "scenario")
+    fields = [f.name for f in dataclasses.fields(p) if f.name not in skip]
+    return tuple(n for n in fields if jnp.ndim(getattr(p, n)) == 0)
+
+
+def grid(sets: list[tuple[str, list[float]]]) -> list[dict]:
+    """The product of the swept values: one dict of overrides per grid point."""
+    names = [n for n, _ in sets]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--set names a parameter twice: {names}")
+    return [dict(zip(names, combo)) for combo in itertools.product(*[v for _, v in sets])]
+
+
+def _final_summary(params, act, n_steps, key):
+    """Reset, ``n_steps`` control steps (dynamic), the Table I counters' summary."""
+
+    def body(_, state):
+        return env.step(state, act(state, params), params)[0]
+
+    state = jax.lax.fori_loop(0, n_steps, body, env.reset(key, params))
+    return mt.summary(state.counters)
+
+
+def make_sweeper(act_factory):
+    """A jitted ``run(params, n_steps, keys)`` over a leading line axis of all three."""
+
+    def one(params, n_steps, key):
+        return _final_summary(params, act_factory(params), n_steps, key)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _stack(items: list):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def run_lines(sweeper, lines: list[tuple], chunk: int, seed: int, progress: bool) -> list[dict]:
+    """Run (params, n_steps) lines ``chunk`` at a time; per-line metrics (Python numbers).
+
+    The last chunk is padded with copies of its last line, so every call has the
+    same shapes and the sweep compiles once.
+    """
+    out = []
+    key = jax.random.PRNGKey(seed)
+    starts = range(0, len(lines), chunk)
+    for s in tqdm(starts, desc="sweep", unit="chunk", disable=not progress, file=sys.stderr):
+        part = lines[s : s + chunk]
+        padded = part + [part[-1]] * (chunk - len(part))
+        params = _stack([p for p, _ in padded])
+        n = jnp.array([n for _, n in padded], jnp.int32)
+        summary = jax.device_get(sweeper(params, n, jnp.stack([key] * chunk)))
+        for i in range(len(part)):
+            out.append({k: runs.to_python(v[i]) for k, v in summary.items()})
+    return out
+
+
+def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dict]:
+    """Rows of (grid point, trace) metrics with the constraint checks."""
+    cfg = EnvConfig(dt=args.dt, history=int(spec.env_overrides.get("history", 30)))
+    base = {k: v for k, v in spec.env_overrides.items() if k != "history"}
+    base.setdefault("delta_s", spec.delta_s)
+    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
+    capacity = sc.trace_capacity(longest)
+    lines, meta = [], []
+    for point in points:
+        for trace in traces:
+            params = runs.trace_params(trace, cfg, capacity, **{**base, **point})
+            lines.append((params, sc.replay_steps(trace.times_s, params.cfg)))
+            meta.append((point, trace, float(params.a_max)))
+    chunk = max(1, min(args.chunk, len(lines)))
+    metrics = run_lines(make_sweeper(spec.make), lines, chunk, args.seed, not args.no_progress)
+    rows = []
+    for (point, trace, a_max), m in zip(meta, metrics):
+        if m["products_detected"] != len(trace):
+            raise SystemExit(f"internal error: {trace.name} replayed {m['products_detected']}")
+        row = dict(point, name=trace.name, **m)
+        row.update(tables.constraint_checks(row, a_max))
+        row["constraints_met"] = all(row[k] for k in tables.CHECKS)
+        rows.append(row)
+    return rows
+
+
+def point_summaries(rows: list[dict], points: list[dict]) -> list[dict]:
+    """Per grid point: its overrides and the totals over its traces."""
+    out = []
+    for point in points:
+        mine = [r for r in rows if all(r[k] == v for k, v in point.items())]
+        s = tables.summarise(mine)
+        out.append(
+            dict(
+                point,
+                products_lost=s["products_lost_total"],
+                lost_partial_boxes=sum(r["lost_partial_boxes"] for r in mine),
+                traces_with_partial=len(mine) - s["no_partial_boxes_count"],
+                lost_empty_boxes=sum(r["lost_empty_boxes"] for r in mine),
+                performance_ok=s["performance_ok_count"],
+                mean_abs_accel=s["mean_abs_accel"]["mean"],
+                accel_ok=s["accel_ok_count"],
+                constraints_met=sum(r["constraints_met"] for r in mine),
+                traces=len(mine),
+            )
+        )
+    return out
+
+
+SUMMARY_COLUMNS = (
+    ("products_lost", "lost"),
+    ("lost_partial_boxes", "partial"),
+    ("traces_with_partial", "on traces"),
+    ("lost_empty_boxes", "empty"),
+    ("performance_ok", ">=99.8%"),
+    ("mean_abs_accel", "mean|a|e-3"),
+    ("accel_ok", "max|a|ok"),
+    ("constraints_met", "all met"),
+)
+
+
+def format_sweep(summaries: list[dict], names: list[str], title: str) -> str:
+    """One line per grid point: swept values, totals, and counts of traces."""
+    head = [*names, *[label for _, label in SUMMARY_COLUMNS]]
+    lines = []
+    for s in summaries:
+        n = s["traces"]
+        cells = [f"{s[k]:g}" for k in names]
+        for key, _ in SUMMARY_COLUMNS:
+            v = s[key]
+            if key == "mean_abs_accel":
+                cells.append(f"{1000.0 * v:.2f}")
+            elif key in ("performance_ok", "accel_ok", "constraints_met", "traces_with_partial"):
+                cells.append(f"{v}/{n}")
+            else:
+                cells.append(str(v))
+        lines.append(cells)
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
+    return "\n".join([title, fmt.format(*head), *[fmt.format(*ln) for ln in lines]])
+
+
+def sweep_plot(summaries: list[dict], name: str, title: str, path: Path) -> Path:
+    """Lost products and partly filled boxes against one swept parameter (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [s[name] for s in summaries]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(x, [s["products_lost"] for s in summaries], "o-", label="lost products")
+    ax.plot(x, [s["lost_partial_boxes"] for s in summaries], "s--", label="partly filled boxes")
+    ax.set_xlabel(name)
+    ax.set_ylabel(f"total over {summaries[0]['traces']} traces")
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.sweeps", description=__doc__.split("\n")[0])
+    p.add_argument("--controller", default="baseline", help="as eval.run (default baseline)")
+    p.add_argument(
+        "--set",
+        action="append",
+        required=True,
+        metavar="NAME=V1,V2,...",
+        help="a machine parameter and its values (repeat for a grid), e.g. delta_s=0,2,4,8",
+    )
+    p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
+    p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
+    p.add_argument("--chunk", type=int, default=16, help="lines per compiled call (default 16)")
+    p.add_argument("--json", metavar="OUT", help="write {rows, points} as JSON")
+    p.add_argument("--plot", metavar="PNG", help="lost products and boxes against the first --set")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        if args.chunk < 1:
+            raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
+        sets = [parse_set(s) for s in args.set]
+        points = grid(sets)
+        spec = ec.parse(args.controller)
+        rows = sweep(spec, load_traces(args.trace), points, args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    names = [n for n, _ in sets]
+    summaries = point_summaries(rows, points)
+    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  ({len(rows)} lines)"
+    print(format_sweep(summaries, names, title))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"rows": rows, "points": summaries}, indent=2))
+    if args.plot:
+        sweep_plot(summaries, names[0], title, Path(args.plot))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""Parameter sweeps: a vmapped line equals the replay of eval.run; refusals; one compile."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from eval import controllers as ec
+from eval import runs
+from eval import sweeps as es
+from packline import scenarios as sc
+from packline import traces as tr
+from packline.config import EnvConfig
+
+
+def _traces(tmp_path):
+    """Two 40-s traces: steady, and lane 1 stopped for 6 s (4 products/s)."""
+    out = []
+    for name, stop in (("steady", (0.0, 0.0)), ("stop", (15.0, 21.0))):
+        t = np.repeat(np.arange(0.0, 40.0, 0.5), 2)
+        lanes = np.tile([0, 1], t.size // 2)
+        keep = ~((lanes == 1) & (t >= stop[0]) & (t < stop[1]))
+        rows = "\n".join(f"{a:.3f},{b}" for a, b in zip(t[keep], lanes[keep]))
+        path = tmp_path / f"{name}.csv"
+        path.write_text("time_s,lane\n" + rows + "\n")
+        out.append(tr.load_trace(path))
+    return out
+
+
+def _args(**kw):
+    return argparse.Namespace(**{"dt": 0.05, "seed": 0, "chunk": 3, "no_progress": True, **kw})
+
+
+def test_a_swept_line_equals_its_single_replay(tmp_path):
+    traces = _traces(tmp_path)
+    spec = ec.parse("feedforward")
+    points = es.grid([es.parse_set("delta_s=0,8")])
+    rows = es.sweep(spec, traces, points, _args())
+    assert len(rows) == 4 and rows[1]["delta_s"] == 0.0 and rows[1]["name"] == "stop"
+    cfg = EnvConfig()
+    capacity = sc.trace_capacity(max(int((t.lanes == 0).sum()) for t in traces))
+    runner = runs.make_runner(spec.make, 64)
+    for row in rows:
+        trace = next(t for t in traces if t.name == row["name"])
+        params = runs.trace_params(trace, cfg, capacity, delta_s=row["delta_s"])
+        want = runs.run_trace(runner, params, trace, 0, 0).metrics
+        for key, value in want.items():
+            if key in ("ms_per_sim_s", "replayed_s"):
+                continue
+            if value is None:  # NaN, e.g. no box out yet
+                assert row[key] is None, (row["name"], key)
+            else:
+                assert row[key] == pytest.approx(value, rel=1e-6), (row["name"], key)
+    # The planned delay matters on the stop: without it the scheduler re-plans.
+    stop = [r for r in rows if r["name"] == "stop"]
+    assert stop[0]["places_invalidated"] > 0 and stop[1]["places_invalidated"] == 0
+
+
+def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
+    traces = _traces(tmp_path)
+    spec = ec.parse("constant:0.13")
+    cfg = EnvConfig()
+    capacity = sc.trace_capacity(80)
+    lines = []
+    for d in (0.0, 8.0):
+        for t in traces:
+            p = runs.trace_params(t, cfg, capacity, delta_s=d)
+            lines.append((p, sc.replay_steps(t.times_s, p.cfg)))
+    sweeper = es.make_sweeper(spec.make)
+    chunked = es.run_lines(sweeper, lines, 3, 0, False)  # 2 calls, the last padded
+    alone = [es.run_lines(sweeper, [line], 3, 0, False)[0] for line in lines]  # padded twice
+    assert chunked == alone
+    assert chunked[0] != chunked[2]  # the delays differ, so do the results
+    assert sweeper._cache_size() == 1
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("delta_s", "NAME=V1"),
+        ("=1,2", "NAME=V1"),
+        ("dt=0.1", "static"),
+        ("history=10", "static"),
+        ("event_prob=0.2", "randomisation range"),
+        ("delta_s=a,b", "not a list of numbers"),
+        ("delta_s=1,inf", "finite"),
+        ("belt_colour=1", "unknown machine parameter; one of v_product"),
+        ("robot_x=2.0", "not a scalar"),
+        ("slots_per_layer=5.5", "whole number"),
+        ("obs_matching=0,2", "a flag"),
+    ],
+)
+def test_bad_set_is_refused(text, needle):
+    with pytest.raises(ValueError, match=needle):
+        es.parse_set(text)
+
+
+def test_grid_is_the_product_and_refuses_a_name_twice():
+    points = es.grid([("delta_s", [0.0, 8.0]), ("cycle_s", [0.6, 0.65, 0.7])])
+    assert len(points) == 6 and points[1] == {"delta_s": 0.0, "cycle_s": 0.65}
+    with pytest.raises(ValueError, match="twice"):
+        es.grid([("delta_s", [0.0]), ("delta_s", [8.0])])
+
+
+def test_cli_prints_the_grid_writes_json_and_plot(tmp_path, capsys):
+    paths = [str(tmp_path / f"{t.name}.csv") for t in _traces(tmp_path)]
+    out = tmp_path / "sweep.json"
+    png = tmp_path / "sweep.png"
+    argv = ["--controller", "feedforward", "--set", "delta_s=0,8", "--trace", *paths]
+    argv += ["--json", str(out), "--plot", str(png), "--no-progress"]
+    assert es.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "delta_s" in text and "(4 lines)" in text
+    doc = json.loads(out.read_text())
+    assert [p["delta_s"] for p in doc["points"]] == [0.0, 8.0] and len(doc["rows"]) == 4
+    assert png.stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--set", "delta_s=0", "--set", "gamma_s=0.5"], "whole number of control steps"),
+        (["--set", "delta_s=0.5"], "whole number of control steps"),
+        (["--set", "delta_s=8", "--chunk", "0"], "--chunk"),
+        (["--set", "delta_s=8", "--controller", "pid"], "unknown controller"),
+    ],
+)
+def test_cli_refuses_bad_options(tmp_path, capsys, argv, needle):
+    paths = [str(tmp_path / f"{t.name}.csv") for t in _traces(tmp_path)]
+    assert es.main([*argv, "--trace", *paths, "--no-progress"]) == 2
+    assert needle in capsys.readouterr().err
