@@ -3,7 +3,7 @@
 Usage:
     python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | rl[:PATH]
                                      | oracle[:LEAD[:FACTOR]]}
-        [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N]
+        [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N] [--warmup S]
         [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
 
 Without ``--trace`` the seven validation traces shipped with the package are run.
@@ -46,6 +46,13 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
+    p.add_argument(
+        "--warmup",
+        type=float,
+        default=EnvConfig.warmup_s,
+        help="steady warm-up before t = 0 [s], whole control steps; it sets where the boxes "
+        f"stand when the trace starts (default {EnvConfig.warmup_s:g})",
+    )
     p.add_argument("--no-obs-matching", action="store_true", help="plain observation")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per trace (median)")
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
@@ -80,7 +87,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
     traces = load_traces(args.trace)
     over = _overrides(args, spec)
     history = int(over.pop("history", EnvConfig.history))
-    cfg = EnvConfig(dt=args.dt, history=history)
+    cfg = EnvConfig(dt=args.dt, history=history, warmup_s=args.warmup)
     longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
     capacity = sc.trace_capacity(longest)
     log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
@@ -102,6 +109,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             dt_s=args.dt,
             obs_matching=bool(params.obs_matching),
             seed=args.seed,
+            warmup_s=args.warmup,
             duration_s=trace.duration_s,
             **res.metrics,
         )
@@ -128,6 +136,8 @@ def main(argv=None) -> int:
         f"{rows[0]['controller']}  gamma={rows[0]['gamma_s']:g} s  delta={rows[0]['delta_s']:g} s"
         f"  dt={args.dt:g} s  obs_matching={rows[0]['obs_matching']}"
     )
+    if args.warmup != EnvConfig.warmup_s:
+        title += f"  warm-up={args.warmup:g} s"
     print(tables.format_table(rows, summary, title))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 
 Usage:
     python -m eval.sweeps --controller CONTROLLER --set NAME=V1,V2,... [--set ...]
-        [--trace FILE ...] [--dt S] [--seed N] [--chunk LINES] [--json OUT]
+        [--trace FILE ...] [--dt S] [--seed N] [--warmup S] [--chunk LINES] [--json OUT]
         [--plot PNG] [--no-progress]
 
 Each ``--set`` names an array-valued machine parameter (``delta_s``, ``gamma_s``,
@@ -139,7 +139,8 @@ def run_lines(sweeper, lines: list[tuple], chunk: int, seed: int, progress: bool
 
 def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dict]:
     """Rows of (grid point, trace) metrics with the constraint checks."""
-    cfg = EnvConfig(dt=args.dt, history=int(spec.env_overrides.get("history", 30)))
+    history = int(spec.env_overrides.get("history", EnvConfig.history))
+    cfg = EnvConfig(dt=args.dt, history=history, warmup_s=args.warmup)
     base = {k: v for k, v in spec.env_overrides.items() if k != "history"}
     base.setdefault("delta_s", spec.delta_s)
     longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
@@ -254,6 +255,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
+    p.add_argument(
+        "--warmup", type=float, default=EnvConfig.warmup_s, help="warm-up [s], as eval.run"
+    )
     p.add_argument("--chunk", type=int, default=16, help="lines per compiled call (default 16)")
     p.add_argument("--json", metavar="OUT", help="write {rows, points} as JSON")
     p.add_argument("--plot", metavar="PNG", help="lost products and boxes against the first --set")
@@ -275,7 +279,8 @@ def main(argv=None) -> int:
         return 2
     names = [n for n, _ in sets]
     summaries = point_summaries(rows, points)
-    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  ({len(rows)} lines)"
+    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={args.warmup:g} s"
+    title += f"  ({len(rows)} lines)"
     print(format_sweep(summaries, names, title))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

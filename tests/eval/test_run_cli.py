@@ -151,3 +151,18 @@ def test_json_output(tmp_path, capsys):
     assert summary["products_lost"]["mean"] == row["products_lost"]
     assert "products_lost_total" in summary and "all_constraints_met" in summary
     assert (tmp_path / "plots" / "short.png").stat().st_size > 1000
+
+
+def test_warmup_is_an_option_and_is_refused_off_the_step(tmp_path, capsys):
+    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(100))
+    trace = _write(tmp_path / "tiny.csv", "time_s,lane\n" + times + "\n")
+    base = ["--controller", "constant", "--trace", trace, "--no-progress", "--repeats", "0"]
+    out = {}
+    for warm in ("60", "61"):
+        assert er.main([*base, "--warmup", warm, "--json", str(tmp_path / f"{warm}.json")]) == 0
+        out[warm] = json.loads((tmp_path / f"{warm}.json").read_text())["scenarios"][0]
+    assert "warm-up=61 s" in capsys.readouterr().out
+    assert out["60"]["warmup_s"] == 60.0 and out["61"]["warmup_s"] == 61.0
+    assert out["61"]["products_detected"] == 100  # the warm-up is left out of every metric
+    assert er.main([*base, "--warmup", "0.5"]) == 2
+    assert "warmup_s=0.5 must be a whole multiple" in capsys.readouterr().err

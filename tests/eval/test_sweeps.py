@@ -29,7 +29,8 @@ def _traces(tmp_path):
 
 
 def _args(**kw):
-    return argparse.Namespace(**{"dt": 0.05, "seed": 0, "chunk": 3, "no_progress": True, **kw})
+    base = {"dt": 0.05, "seed": 0, "warmup": 60.0, "chunk": 3, "no_progress": True}
+    return argparse.Namespace(**{**base, **kw})
 
 
 def test_a_swept_line_equals_its_single_replay(tmp_path):
