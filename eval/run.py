@@ -107,6 +107,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             gamma_s=float(params.gamma_s),
             delta_s=float(params.delta_s),
             dt_s=args.dt,
+            inflow_window_s=params.cfg.inflow_window_s,
             obs_matching=bool(params.obs_matching),
             seed=args.seed,
             warmup_s=args.warmup,
@@ -138,6 +139,8 @@ def main(argv=None) -> int:
     )
     if args.warmup != EnvConfig.warmup_s:
         title += f"  warm-up={args.warmup:g} s"
+    if rows[0]["inflow_window_s"] != EnvConfig.inflow_window_s:  # a policy trained so
+        title += f"  inflow window={rows[0]['inflow_window_s']:g} s"
     print(tables.format_table(rows, summary, title))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -163,6 +163,7 @@ def test_warmup_is_an_option_and_is_refused_off_the_step(tmp_path, capsys):
         out[warm] = json.loads((tmp_path / f"{warm}.json").read_text())["scenarios"][0]
     assert "warm-up=61 s" in capsys.readouterr().out
     assert out["60"]["warmup_s"] == 60.0 and out["61"]["warmup_s"] == 61.0
+    assert out["60"]["inflow_window_s"] == 10.0  # printed in the title only when not 10
     assert out["61"]["products_detected"] == 100  # the warm-up is left out of every metric
     assert er.main([*base, "--warmup", "0.5"]) == 2
     assert "warmup_s=0.5 must be a whole multiple" in capsys.readouterr().err
