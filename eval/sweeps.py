@@ -5,7 +5,7 @@ Usage:
         [--trace FILE ...] [--dt S] [--seed N] [--warmup S] [--chunk LINES] [--json OUT]
         [--plot PNG] [--no-progress]
 
-Each ``--set`` names an array-valued machine parameter (``delta_s``, ``gamma_s``,
+Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
 ``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`); the
 grid is the product of their values. Every (grid point, trace) pair is one line:
 the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped

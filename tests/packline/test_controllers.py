@@ -58,40 +58,35 @@ def test_oracle_counts_the_warm_up_before_t0():
     assert abs(_oracle_speed(*_lanes(0.0, 0.0), step=0, lead_s=14.0) - matched) <= 1e-5
 
 
-def test_feed_forward_equals_the_lead_14_oracle_after_the_warm_up():
-    # Both command the matched speed of the detections in [k - 10, k): the
-    # feed-forward from its measured buckets, the oracle from the recording.
-    times, lanes = _lanes(30.0, 38.0)  # lane 1 stops for 8 s
+def _feed_forward_against_oracle(ff, oracle, from_step: int, steps: int = 45):
+    """Run ``ff`` on lane 1 stopping for 8 s from t = 30 s; check it equals ``oracle``
+    from ``from_step`` on (once the window has left the warm-up); its speeds."""
+    times, lanes = _lanes(30.0, 38.0)
     p = trace_params(times, lanes, CFG)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
-    ff, oracle = jax.jit(controllers.feed_forward()), jax.jit(controllers.oracle(14.0))
-    step = jax.jit(env.step)
+    ff, oracle, step = jax.jit(ff), jax.jit(oracle), jax.jit(env.step)
     speeds = []
-    for k in range(45):
+    for k in range(steps):
         a = ff(state, p)
-        if k >= 10:
+        if k >= from_step:
             assert float(a) == float(oracle(state, p)), k
         speeds.append(float(env.speed_of_action(a, p)))
         state, *_ = step(state, a, p)
+    return speeds
+
+
+def test_feed_forward_equals_the_lead_14_oracle_after_the_warm_up():
+    # Both command the matched speed of the detections in [k - 10, k): the
+    # feed-forward from its measured buckets, the oracle from the recording.
+    speeds = _feed_forward_against_oracle(controllers.feed_forward(), controllers.oracle(14.0), 10)
     assert min(speeds[31:45]) < speeds[29] - 0.02  # it follows the stop once it is measured
 
 
 def test_short_window_feed_forward_equals_its_causal_oracle():
     # The newest 3 s of detections, [k - 3, k): the oracle whose window ends at k
     # (lead 9 + 1.5 s, width 3 s) reads the same products from the recording.
-    times, lanes = _lanes(30.0, 38.0)
-    p = trace_params(times, lanes, CFG)
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
-    ff = jax.jit(controllers.feed_forward(3.0))
-    oracle = jax.jit(controllers.oracle(10.5, width_s=3.0))
-    step = jax.jit(env.step)
-    speeds = []
-    for k in range(45):
-        a = ff(state, p)
-        if k >= 3:
-            assert float(a) == float(oracle(state, p)), k
-        speeds.append(float(env.speed_of_action(a, p)))
-        state, *_ = step(state, a, p)
+    oracle = controllers.oracle(10.5, width_s=3.0)
+    speeds = _feed_forward_against_oracle(controllers.feed_forward(3.0), oracle, 3)
     # Half the inflow from the stop: it halves the speed within 3 s, where the 10-s
     # window takes 10.
     assert abs(speeds[34] - 0.5 * speeds[29]) <= 1e-6
