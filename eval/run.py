@@ -81,15 +81,26 @@ def _overrides(args, spec: ec.ControllerSpec) -> dict:
     return over
 
 
+def replay_setup(traces, overrides: dict, dt: float, warmup_s: float):
+    """What replaying ``traces`` with one compiled runner needs.
+
+    Returns:
+        (cfg, overrides, capacity): the static config (tick, warm-up, and the
+        history of ``overrides``), the remaining machine overrides, and the trace
+        capacity that fits the busiest lane of any trace.
+    """
+    over = dict(overrides)
+    history = int(over.pop("history", EnvConfig.history))
+    cfg = EnvConfig(dt=dt, history=history, warmup_s=warmup_s)
+    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
+    return cfg, over, sc.trace_capacity(longest)
+
+
 def evaluate(args) -> tuple[list[dict], dict, list]:
     """Run every trace; return rows, summary and the logs."""
     spec = ec.parse(args.controller)
     traces = load_traces(args.trace)
-    over = _overrides(args, spec)
-    history = int(over.pop("history", EnvConfig.history))
-    cfg = EnvConfig(dt=args.dt, history=history, warmup_s=args.warmup)
-    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
-    capacity = sc.trace_capacity(longest)
+    cfg, over, capacity = replay_setup(traces, _overrides(args, spec), args.dt, args.warmup)
     log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
     runner = make_runner(spec.make, log_len)
     rows, logs = [], []
@@ -115,7 +126,6 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             **res.metrics,
         )
         row.update(tables.constraint_checks(row, float(params.a_max)))
-        row["constraints_met"] = all(row[k] for k in tables.CHECKS)
         if row["products_detected"] != len(trace):
             raise SystemExit(
                 f"internal error: {trace.name} replayed {row['products_detected']} "

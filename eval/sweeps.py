@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from eval import controllers as ec
 from eval import runs, tables
-from eval.run import load_traces
+from eval.run import load_traces, replay_setup
 from packline import env
 from packline import metrics as mt
 from packline import scenarios as sc
@@ -139,12 +139,8 @@ def run_lines(sweeper, lines: list[tuple], chunk: int, seed: int, progress: bool
 
 def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dict]:
     """Rows of (grid point, trace) metrics with the constraint checks."""
-    history = int(spec.env_overrides.get("history", EnvConfig.history))
-    cfg = EnvConfig(dt=args.dt, history=history, warmup_s=args.warmup)
-    base = {k: v for k, v in spec.env_overrides.items() if k != "history"}
-    base.setdefault("delta_s", spec.delta_s)
-    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
-    capacity = sc.trace_capacity(longest)
+    over = {"delta_s": spec.delta_s, **spec.env_overrides}
+    cfg, base, capacity = replay_setup(traces, over, args.dt, args.warmup)
     lines, meta = [], []
     for point in points:
         for trace in traces:
@@ -159,7 +155,6 @@ def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dic
             raise SystemExit(f"internal error: {trace.name} replayed {m['products_detected']}")
         row = dict(point, name=trace.name, **m)
         row.update(tables.constraint_checks(row, a_max))
-        row["constraints_met"] = all(row[k] for k in tables.CHECKS)
         rows.append(row)
     return rows
 

@@ -27,14 +27,16 @@ COLUMNS = (
 
 
 def constraint_checks(m: dict, a_max: float) -> dict:
-    """The four constraints of the paper for one scenario."""
+    """The four constraints of the paper for one scenario (``CHECKS``), and
+    ``constraints_met``: all four."""
     perf = m.get("performance_pct")
-    return dict(
+    checks = dict(
         performance_ok=perf is not None and perf >= PERF_MIN,
         no_empty_boxes=m["lost_empty_boxes"] == 0,
         no_partial_boxes=m["lost_partial_boxes"] == 0,
         accel_ok=m["max_abs_accel"] <= a_max + 1e-9,
     )
+    return {**checks, "constraints_met": all(checks.values())}
 
 
 def summarise(rows: list[dict]) -> dict:
