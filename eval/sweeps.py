@@ -210,9 +210,7 @@ def format_sweep(summaries: list[dict], names: list[str], title: str) -> str:
             else:
                 cells.append(str(v))
         lines.append(cells)
-    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
-    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
-    return "\n".join([title, fmt.format(*head), *[fmt.format(*ln) for ln in lines]])
+    return "\n".join([title, *tables.aligned(head, lines)])
 
 
 def sweep_plot(summaries: list[dict], name: str, title: str, path: Path) -> Path:

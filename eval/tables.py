@@ -69,6 +69,13 @@ def _cell(value, fmt: str, key: str) -> str:
     return fmt.format(value)
 
 
+def aligned(head: list[str], lines: list[list]) -> list[str]:
+    """``head`` and ``lines`` as right-aligned text columns, two spaces apart."""
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
+    return [fmt.format(*head), *[fmt.format(*ln) for ln in lines]]
+
+
 def format_table(rows: list[dict], summary: dict, title: str) -> str:
     """A plain-text Table I: one row per scenario, then mean (std), then checks."""
     head = ["scenario", *[c[1] for c in COLUMNS], "constraints"]
@@ -84,9 +91,7 @@ def format_table(rows: list[dict], summary: dict, title: str) -> str:
     n = summary["scenarios"]
     mean.append("all met" if summary["all_constraints_met"] else "violated")
     lines.append(mean)
-    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
-    fmt = "  ".join(f"{{:>{w}}}" for w in widths)
-    out = [title, fmt.format(*head), *[fmt.format(*ln) for ln in lines]]
+    out = [title, *aligned(head, lines)]
     out.append(
         f"constraints met on {n} scenarios: performance >= {PERF_MIN}% "
         f"{summary['performance_ok_count']}/{n}, "

@@ -77,7 +77,8 @@ def feed_forward(window_s: float | None = None):
     inflow feature) and nothing else; on a trace it equals ``oracle(lead_s=14)``
     once the window has left the warm-up. ``window_s`` counts only the newest
     seconds of the line's own per-second detections instead (more than the
-    agent's 10-s feature tells): it equals ``oracle(9 + window_s / 2, window_s)``.
+    agent's 10-s feature tells): with the default delays (gamma + delta = 9 s) it
+    equals ``oracle(9 + window_s / 2, window_s)``.
     """
 
     def act(state: EnvState, params: EnvParams):
