@@ -49,7 +49,13 @@ class ActorCritic(nn.Module):
     init_log_std: float = -0.5
     actor_dim: int | None = None
 
-    @nn.compact
+    def setup(self):
+        self.actor = MLP(self.hidden_sizes, ACTION_DIM, out_scale=0.01)
+        self.critic = MLP(self.hidden_sizes, 1, out_scale=1.0)
+        self.log_std = self.param(
+            "log_std", nn.initializers.constant(self.init_log_std), (ACTION_DIM,)
+        )
+
     def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """Evaluates the policy and value heads.
 
@@ -62,11 +68,17 @@ class ActorCritic(nn.Module):
             log_std: float32 [ACTION_DIM] state-independent log std.
             value: float32 [...] state value.
         """
+        mean, log_std = self.policy(obs)
+        return mean, log_std, self.value(obs)
+
+    def policy(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """The policy head alone: (mean [..., ACTION_DIM], log_std [ACTION_DIM])."""
         actor_obs = obs if self.actor_dim is None else obs[..., : self.actor_dim]
-        mean = MLP(self.hidden_sizes, ACTION_DIM, out_scale=0.01, name="actor")(actor_obs)
-        value = MLP(self.hidden_sizes, 1, out_scale=1.0, name="critic")(obs)[..., 0]
-        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (ACTION_DIM,))
-        return mean, log_std, value
+        return self.actor(actor_obs), self.log_std
+
+    def value(self, obs: jnp.ndarray) -> jnp.ndarray:
+        """The value head alone: float32 [...] from obs [..., D]."""
+        return self.critic(obs)[..., 0]
 
 
 def make_network(

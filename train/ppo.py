@@ -2,7 +2,8 @@
 
 `update_step` = rollout of N lines (vmap inside `lax.scan`, auto-reset), GAE with
 truncation bootstrapping, advantage normalisation, `update_epochs` epochs of
-shuffled minibatch Adam steps (`lax.scan`), and the running observation-statistics
+shuffled minibatch Adam steps (`lax.scan`; minibatches drawn within each device's
+lines when they are split over several), and the running observation-statistics
 update. It is compiled once per (env, config); `train` drives it from Python in
 chunks, logging to tqdm, `metrics.csv` and (if importable) TensorBoard.
 
@@ -174,21 +175,43 @@ def minibatch_update(carry, minibatch: Batch, *, network, optimizer, config: PPO
     return (params, opt_state), {**aux, "grad_norm": optax.tree.norm(grads)}
 
 
-def epoch(carry, _, *, batch: Batch, network, optimizer, config: PPOConfig):
+def shard_minibatches(key: jax.Array, batch: Batch, config: PPOConfig, shards: int) -> Batch:
+    """Shuffled minibatches of a line-major batch whose lines are split in `shards` blocks.
+
+    Each block (the lines of one device) is shuffled on its own, and every
+    minibatch takes an equal share of each block: the gather is per block, so no
+    sample crosses devices (the data-parallel split of Brax's PPO). With one block
+    it is a plain shuffle of the batch.
+
+    Returns:
+        `Batch` with leading axes [num_minibatches, minibatch_size].
+    """
+    per = config.batch_size // shards
+    perms = jax.vmap(lambda k: jax.random.permutation(k, per))(jax.random.split(key, shards))
+    m = config.num_minibatches
+
+    def split(x):
+        x = jax.vmap(lambda block, p: block[p])(x.reshape((shards, per) + x.shape[1:]), perms)
+        x = jnp.swapaxes(x.reshape((shards, m, per // m) + x.shape[2:]), 0, 1)
+        return x.reshape((m, config.minibatch_size) + x.shape[3:])
+
+    return jax.tree_util.tree_map(split, batch)
+
+
+def epoch(carry, _, *, batch: Batch, network, optimizer, config: PPOConfig, shards: int = 1):
     """One pass over the batch in shuffled minibatches (`lax.scan`).
 
     Args:
         carry: (params, opt_state, key).
-        batch: `Batch` with leading axis config.batch_size.
+        batch: `Batch` with leading axis config.batch_size, line-major.
+        shards: blocks of lines the batch is split in (see `shard_minibatches`).
 
     Returns:
         ((params, opt_state, key), aux dict averaged over minibatches).
     """
     params, opt_state, key = carry
     key, k_perm = jax.random.split(key)
-    perm = jax.random.permutation(k_perm, config.batch_size)
-    shape = (config.num_minibatches, config.minibatch_size)
-    minibatches = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
+    minibatches = shard_minibatches(k_perm, batch, config, shards)
     step = functools.partial(minibatch_update, network=network, optimizer=optimizer, config=config)
     (params, opt_state), aux = jax.lax.scan(step, (params, opt_state), minibatches)
     return (params, opt_state, key), jax.tree_util.tree_map(jnp.mean, aux)
@@ -225,7 +248,10 @@ def scale_rewards(transitions, ret_norm: RunningNorm, ret_acc: jnp.ndarray, conf
 
 
 def make_batch(transitions, rewards: jnp.ndarray, config: PPOConfig) -> Batch:
-    """GAE over [T, N] transitions, advantage normalisation, flattening to [T*N].
+    """GAE over [T, N] transitions, advantage normalisation, flattening to [N*T].
+
+    The batch is line-major (sample n * T + t is step t of line n), so the lines
+    of one device stay one contiguous block.
 
     Args:
         transitions: [T, N] transitions.
@@ -245,7 +271,7 @@ def make_batch(transitions, rewards: jnp.ndarray, config: PPOConfig) -> Batch:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
     def flat(x):
-        return x.reshape((config.batch_size,) + x.shape[2:])
+        return jnp.swapaxes(x, 0, 1).reshape((config.batch_size,) + x.shape[2:])
 
     return Batch(
         obs=flat(transitions.obs),
@@ -258,7 +284,7 @@ def make_batch(transitions, rewards: jnp.ndarray, config: PPOConfig) -> Batch:
 
 def summarize(transitions, ends, batch: Batch, aux, params, lr) -> dict[str, jnp.ndarray]:
     """Scalar metrics of one update (episode statistics as sums, see `aggregate`)."""
-    residual = batch.returns - transitions.value.reshape(-1)
+    residual = batch.returns - jnp.swapaxes(transitions.value, 0, 1).reshape(-1)  # line-major
     explained_var = 1.0 - jnp.var(residual) / (jnp.var(batch.returns) + 1e-8)
     metrics = {
         "reward_mean": transitions.reward.mean(),
@@ -276,8 +302,8 @@ def summarize(transitions, ends, batch: Batch, aux, params, lr) -> dict[str, jnp
     return metrics
 
 
-@functools.partial(jax.jit, static_argnames=("env", "config"))
-def update_step(state: TrainState, env_params, *, env, config: PPOConfig):
+@functools.partial(jax.jit, static_argnames=("env", "config", "shards"))
+def update_step(state: TrainState, env_params, *, env, config: PPOConfig, shards: int = 1):
     """One PPO update: rollout, GAE, epochs of minibatch SGD, normaliser update.
 
     Args:
@@ -285,6 +311,8 @@ def update_step(state: TrainState, env_params, *, env, config: PPOConfig):
         env_params: the env's params pytree (static shape fields in its treedef).
         env: env module-like object (static).
         config: `PPOConfig` (static).
+        shards: devices the lines are split over (static, see `line_shards`);
+            minibatches are drawn within each device's lines.
 
     Returns:
         (next TrainState, dict of float32 [] metrics of this update).
@@ -306,7 +334,7 @@ def update_step(state: TrainState, env_params, *, env, config: PPOConfig):
     rewards, ret_norm, ret_acc = scale_rewards(transitions, state.ret_norm, state.ret_acc, config)
     batch = make_batch(transitions, rewards, config)
     run_epoch = functools.partial(
-        epoch, batch=batch, network=network, optimizer=optimizer, config=config
+        epoch, batch=batch, network=network, optimizer=optimizer, config=config, shards=shards
     )
     (params, opt_state, _), aux = jax.lax.scan(
         run_epoch, (state.params, state.opt_state, k_sgd), None, length=config.update_epochs
@@ -400,6 +428,12 @@ def _start_state(config, env, env_params, resume):
     return checkpoint.restore_into(jax.eval_shape(init), leaves, what=f"checkpoint {resume!r}")
 
 
+def line_shards(config: PPOConfig) -> int:
+    """Devices the lines are split over: all local ones if N divides evenly, else 1."""
+    n = len(jax.local_devices())
+    return n if n >= 2 and config.num_envs % n == 0 else 1
+
+
 def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
     """Spreads the lines over all local devices (data parallel), if there are several.
 
@@ -407,12 +441,12 @@ def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
     line axis N over a 1-D mesh; everything else is replicated. XLA partitions
     the jitted update accordingly (on the CPU, run with
     XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores). With one
-    device, or N not divisible by the device count, `state` is returned unchanged.
+    device, or N not divisible by the device count (`line_shards` is 1), `state` is
+    returned unchanged.
     """
-    devices = jax.local_devices()
-    if len(devices) < 2 or config.num_envs % len(devices):
+    if line_shards(config) == 1:
         return state
-    mesh = Mesh(np.array(devices), ("lines",))
+    mesh = Mesh(np.array(jax.local_devices()), ("lines",))
     lines, replicated = NamedSharding(mesh, P("lines")), NamedSharding(mesh, P())
     state = jax.device_put(state, replicated)
     return state.replace(
@@ -481,14 +515,23 @@ def train(
     config, env, out_dir, start_update = _resolve_run(config, env, out_dir, resume, save)
     env_params = env.make_params(**config.env_kwargs)
     state = _start_state(config, env, env_params, resume)
-    state = shard_state(state, config) if shard else state
+    shards = line_shards(config) if shard else 1
+    state = shard_state(state, config) if shards > 1 else state
     logger = None
     if save:
         logger = MetricsLogger(out_dir, start_update if resume else None, tensorboard)
     end_update = min(config.num_updates, stop_at_update or config.num_updates)
     try:
         state, rows = _loop(
-            state, env, env_params, config, (start_update, end_update), out_dir, logger, progress
+            state,
+            env,
+            env_params,
+            config,
+            (start_update, end_update),
+            out_dir,
+            logger,
+            progress,
+            shards,
         )
     finally:
         if logger is not None:
@@ -512,7 +555,7 @@ def _resolve_run(config, env, out_dir, resume, save):
     return config or PPOConfig(), resolve_env(env), out_dir, start_update
 
 
-def _loop(state, env, env_params, config, updates, out_dir, logger, progress):
+def _loop(state, env, env_params, config, updates, out_dir, logger, progress, shards=1):
     """Calls `update_step` from updates[0] to updates[1]; logs rows, saves checkpoints.
 
     Returns:
@@ -533,7 +576,7 @@ def _loop(state, env, env_params, config, updates, out_dir, logger, progress):
     rows, chunk, last_ep, t0 = [], [], {}, time.time()
     t_last = t0
     while update < end_update:
-        state, metrics = update_step(state, env_params, env=env, config=config)
+        state, metrics = update_step(state, env_params, env=env, config=config, shards=shards)
         update += 1
         chunk.append(metrics)
         if update % config.log_every == 0 or update == end_update:

@@ -218,10 +218,32 @@ def accumulate_episode(acc: EpisodeAcc, reward, info, done) -> tuple[EpisodeAcc,
     return cleared, end
 
 
+def terminal_values(next_obs: jnp.ndarray, done: jnp.ndarray, *, params, norm, network, config):
+    """V of the pre-reset observation where a line is done, 0 elsewhere: float32 [N].
+
+    The critic runs only when some line is done (`lax.cond`); every other step's
+    bootstrap value is the next step's V(obs), computed after the rollout.
+    """
+
+    def values(obs):
+        v = network.apply(params, maybe_normalize(norm, obs, config), method=network.value)
+        return jnp.where(done, v, 0.0).astype(jnp.float32)
+
+    def zeros(obs):
+        return jnp.zeros(obs.shape[:1], jnp.float32)
+
+    return jax.lax.cond(jnp.any(done), values, zeros, next_obs)
+
+
 def env_step(
     carry: RolloutState, key: jax.Array, *, params, norm, network, env, env_params, config
 ) -> tuple[RolloutState, tuple[Transition, EpisodeEnd]]:
-    """One control step of N lines: act, step, bootstrap value, auto-reset.
+    """One control step of N lines: act, step, auto-reset.
+
+    Only the policy head runs here; the values are filled in by `rollout` (see
+    `with_values`), except the bootstrap value of a done line's pre-reset
+    observation, which is computed here (`terminal_values`) and carried in
+    `next_value` (0 where the line goes on).
 
     Args:
         carry: rollout state before the step.
@@ -230,11 +252,12 @@ def env_step(
         env, env_params, config: environment module, its params, `PPOConfig`.
 
     Returns:
-        (rollout state after the step, (transition [N], finished-episode stats [N])).
+        (rollout state after the step, (transition [N] with value 0, finished-episode
+        stats [N])).
     """
     k_act, k_reset = jax.random.split(key)
     obs = maybe_normalize(norm, carry.obs, config)
-    mean, log_std, value = network.apply(params, obs)
+    mean, log_std = network.apply(params, obs, method=network.policy)
     action, log_prob = networks.sample_action(k_act, mean, log_std)
     env_action = jnp.clip(action[..., 0] + prior_action(carry.obs, env, env_params, config), -1, 1)
     env_state, next_obs, reward, terminated, truncated, info = jax.vmap(
@@ -243,8 +266,10 @@ def env_step(
     next_obs = next_obs.astype(jnp.float32)
     if config.privileged_critic:
         next_obs = observe_lines(env_state, env=env, env_params=env_params, config=config)
-    _, _, next_value = network.apply(params, maybe_normalize(norm, next_obs, config))
     done = jnp.logical_or(terminated, truncated)
+    next_value = terminal_values(
+        next_obs, done, params=params, norm=norm, network=network, config=config
+    )
     acc, end = accumulate_episode(carry.acc, reward, info, done)
     env_state, next_obs = reset_done_lines(
         k_reset, env_state, next_obs, done, env=env, env_params=env_params, config=config
@@ -254,13 +279,35 @@ def env_step(
         raw_obs=carry.obs,
         action=action,
         log_prob=log_prob,
-        value=value,
+        value=jnp.zeros_like(log_prob),
         next_value=next_value,
         reward=reward.astype(jnp.float32),
         terminated=terminated,
         truncated=truncated,
     )
     return RolloutState(env_state=env_state, obs=next_obs, acc=acc), (transition, end)
+
+
+def with_values(transitions: Transition, last_obs: jnp.ndarray, *, params, norm, network, config):
+    """Fills in V(obs) and the bootstrap V(next obs) of [T, N] transitions.
+
+    One batched critic pass over the T observations and the last one: the value of
+    step t + 1 is step t's bootstrap value, except where a line was done at t,
+    whose pre-reset value `env_step` already put in `next_value`.
+
+    Args:
+        transitions: [T, N] transitions from `env_step`.
+        last_obs: float32 [N, D] raw observation after the last step.
+
+    Returns:
+        The transitions with `value` and `next_value` float32 [T, N].
+    """
+    last = maybe_normalize(norm, last_obs, config)[None]
+    obs = jnp.concatenate([transitions.obs, last], axis=0)
+    values = network.apply(params, obs, method=network.value).astype(jnp.float32)
+    done = jnp.logical_or(transitions.terminated, transitions.truncated)
+    next_value = jnp.where(done, transitions.next_value, values[1:])
+    return transitions.replace(value=values[:-1], next_value=next_value)
 
 
 def rollout(
@@ -294,4 +341,7 @@ def rollout(
 
     keys = jax.random.split(key, config.rollout_len)
     state, (transitions, ends) = jax.lax.scan(body, state, keys)
+    transitions = with_values(
+        transitions, state.obs, params=params, norm=norm, network=network, config=config
+    )
     return state, transitions, ends

@@ -60,8 +60,9 @@ def test_update_step_compiled_once(run_a):
     assert ppo.trace_count(toy_env, TINY) == 1
     params = toy_env.make_params(**TINY.env_kwargs)
     state = run_a.state
+    shards = ppo.line_shards(TINY)  # as `train` calls it
     for _ in range(3):
-        state, _ = ppo.update_step(state, params, env=toy_env, config=TINY)
+        state, _ = ppo.update_step(state, params, env=toy_env, config=TINY, shards=shards)
     assert ppo.trace_count(toy_env, TINY) == 1
     assert int(state.update) == 9 and int(state.env_steps) == 9 * TINY.batch_size
 
@@ -204,6 +205,82 @@ def test_rollout_centres_actions_on_the_prior_only_with_ff_prior():
     on = rollout.prior_action(obs, prior_env, None, TINY.replace(ff_prior=True))
     np.testing.assert_array_equal(off, [0.0, 0.0])
     np.testing.assert_allclose(on, [0.2, -0.5])
+
+
+def _critic_setup(n_obs=5):
+    net = ppo.networks.make_network((8,), -1.0)
+    params = ppo.networks.init_params(net, jax.random.PRNGKey(0), n_obs)
+    norm = init_norm(n_obs)
+    return net, params, norm, TINY.replace(obs_clip=5.0)
+
+
+def test_with_values_bootstraps_from_the_next_step_except_where_done():
+    from train import rollout
+
+    net, params, norm, cfg = _critic_setup()
+    T, N = 3, 2
+    obs = jax.random.normal(jax.random.PRNGKey(1), (T, N, 5))
+    last_obs = jax.random.normal(jax.random.PRNGKey(2), (N, 5))
+    truncated = jnp.zeros((T, N), bool).at[1, 0].set(True)
+    zeros = jnp.zeros((T, N))
+    tr = rollout.Transition(
+        obs=obs,  # already normalised; `last_obs` is raw
+        raw_obs=obs,
+        action=jnp.zeros((T, N, 1)),
+        log_prob=zeros,
+        value=zeros,
+        next_value=jnp.where(truncated, 7.0, 0.0),  # V of line 0's pre-reset obs at t=1
+        reward=zeros,
+        terminated=jnp.zeros((T, N), bool),
+        truncated=truncated,
+    )
+    out = rollout.with_values(tr, last_obs, params=params, norm=norm, network=net, config=cfg)
+    v = np.asarray(net.apply(params, obs)[2])
+    v_last = np.asarray(net.apply(params, normalize(norm, last_obs, cfg.obs_clip))[2])
+    np.testing.assert_allclose(out.value, v, rtol=1e-6, atol=1e-6)
+    want = np.concatenate([v[1:], v_last[None]], axis=0)
+    want[1, 0] = 7.0
+    np.testing.assert_allclose(out.next_value, want, rtol=1e-6, atol=1e-6)
+
+
+def test_terminal_values_only_where_done():
+    from train import rollout
+
+    net, params, norm, cfg = _critic_setup()
+    next_obs = jax.random.normal(jax.random.PRNGKey(3), (3, 5))
+    kw = dict(params=params, norm=norm, network=net, config=cfg)
+    done = jnp.array([False, True, False])
+    v = np.asarray(net.apply(params, normalize(norm, next_obs, cfg.obs_clip))[2])
+    got = rollout.terminal_values(next_obs, done, **kw)
+    np.testing.assert_allclose(got, [0.0, v[1], 0.0], rtol=1e-6, atol=1e-6)
+    none = rollout.terminal_values(next_obs, jnp.zeros(3, bool), **kw)
+    np.testing.assert_array_equal(none, np.zeros(3))
+
+
+@pytest.mark.parametrize("shards", [1, 2, 4])
+def test_shard_minibatches_keep_each_device_block_apart(shards):
+    cfg = TINY.replace(num_envs=8, rollout_len=4, num_minibatches=2)  # batch 32
+    b = cfg.batch_size
+    batch = ppo.Batch(
+        obs=jnp.arange(b)[:, None] * jnp.ones((1, 3)),
+        action=jnp.arange(b)[:, None].astype(jnp.float32),
+        log_prob=jnp.arange(b),
+        advantages=jnp.arange(b),
+        returns=jnp.arange(b),
+    )
+    mb = ppo.shard_minibatches(jax.random.PRNGKey(0), batch, cfg, shards)
+    idx = np.asarray(mb.log_prob)
+    assert idx.shape == (cfg.num_minibatches, cfg.minibatch_size)
+    assert sorted(idx.ravel()) == list(range(b))  # every sample once per epoch
+    np.testing.assert_array_equal(np.asarray(mb.obs)[..., 0], idx)  # fields stay aligned
+    np.testing.assert_array_equal(np.asarray(mb.action)[..., 0], idx)
+    per = b // shards
+    for m in range(cfg.num_minibatches):  # an equal share of each block, in block order
+        blocks = idx[m] // per
+        np.testing.assert_array_equal(blocks, np.repeat(np.arange(shards), per // cfg.num_minibatches))
+    assert not np.array_equal(idx.ravel(), np.arange(b))  # shuffled
+    other = ppo.shard_minibatches(jax.random.PRNGKey(1), batch, cfg, shards)
+    assert not np.array_equal(np.asarray(other.log_prob), idx)
 
 
 def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
