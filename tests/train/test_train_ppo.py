@@ -275,9 +275,9 @@ def test_shard_minibatches_keep_each_device_block_apart(shards):
     np.testing.assert_array_equal(np.asarray(mb.obs)[..., 0], idx)  # fields stay aligned
     np.testing.assert_array_equal(np.asarray(mb.action)[..., 0], idx)
     per = b // shards
+    share = np.repeat(np.arange(shards), per // cfg.num_minibatches)
     for m in range(cfg.num_minibatches):  # an equal share of each block, in block order
-        blocks = idx[m] // per
-        np.testing.assert_array_equal(blocks, np.repeat(np.arange(shards), per // cfg.num_minibatches))
+        np.testing.assert_array_equal(idx[m] // per, share)
     assert not np.array_equal(idx.ravel(), np.arange(b))  # shuffled
     other = ppo.shard_minibatches(jax.random.PRNGKey(1), batch, cfg, shards)
     assert not np.array_equal(np.asarray(other.log_prob), idx)
