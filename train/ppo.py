@@ -429,9 +429,14 @@ def _start_state(config, env, env_params, resume):
 
 
 def line_shards(config: PPOConfig) -> int:
-    """Devices the lines are split over: all local ones if N divides evenly, else 1."""
+    """Devices the lines are split over: all local ones, or 1 if they do not split evenly.
+
+    The lines (N) and each device's share of every minibatch (see
+    `shard_minibatches`) must divide evenly by the device count.
+    """
     n = len(jax.local_devices())
-    return n if n >= 2 and config.num_envs % n == 0 else 1
+    even = config.num_envs % n == 0 and (config.batch_size // n) % config.num_minibatches == 0
+    return n if n >= 2 and even else 1
 
 
 def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
@@ -441,7 +446,7 @@ def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
     line axis N over a 1-D mesh; everything else is replicated. XLA partitions
     the jitted update accordingly (on the CPU, run with
     XLA_FLAGS=--xla_force_host_platform_device_count=2 to use two cores). With one
-    device, or N not divisible by the device count (`line_shards` is 1), `state` is
+    device, or lines that do not split evenly (`line_shards` is 1), `state` is
     returned unchanged.
     """
     if line_shards(config) == 1:
@@ -516,7 +521,7 @@ def train(
     env_params = env.make_params(**config.env_kwargs)
     state = _start_state(config, env, env_params, resume)
     shards = line_shards(config) if shard else 1
-    state = shard_state(state, config) if shards > 1 else state
+    state = shard_state(state, config) if shard else state
     logger = None
     if save:
         logger = MetricsLogger(out_dir, start_update if resume else None, tensorboard)

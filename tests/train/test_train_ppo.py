@@ -421,6 +421,10 @@ r = ppo.train(cfg, env=toy_env, save=False, progress=False)
 assert ppo.trace_count(toy_env, cfg) == 1
 assert r.state.rollout.obs.sharding.spec == jax.sharding.PartitionSpec("lines")
 assert int(r.state.update) == 4
+assert ppo.line_shards(cfg) == 2
+assert ppo.line_shards(cfg.replace(num_envs=3)) == 1  # lines do not split
+# lines split, but a device's 3 samples do not fill 6 minibatches evenly
+assert ppo.line_shards(cfg.replace(num_envs=2, rollout_len=3, num_minibatches=6)) == 1
 print("SHARDED_OK")
 """
 
