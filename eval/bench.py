@@ -2,10 +2,14 @@
 
 Usage:
     python -m eval.bench [--lines 1024] [--steps 30] [--repeats 3] [--devices N]
+    python -m eval.bench --trainer [--repeats 5]
 
 Every step is one control second (20 ticks at the default dt) with the
 observation computed. The lines are split over the host's XLA devices (one per
 core by default). Compilation is excluded; the median of the repeats is printed.
+``--trainer`` times whole PPO updates of `train.ppo`'s default config instead
+(rollout, GAE, SGD epochs; lines split as `train.ppo` splits them) and prints env
+steps per second and the wall time that makes for the default training length.
 """
 
 from __future__ import annotations
@@ -78,6 +82,41 @@ def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
     )
 
 
+def trainer_benchmark(repeats: int, config=None) -> dict:
+    """Median wall time of one PPO update (`train.ppo.update_step`), compilation excluded.
+
+    Args:
+        repeats: timed updates after the compiling one.
+        config: `PPOConfig` (default: the trainer's defaults).
+    """
+    import functools
+
+    from train import ppo
+    from train.config import PPOConfig
+
+    config = config or PPOConfig()
+    params = env.make_params(**config.env_kwargs)
+    shards = ppo.line_shards(config)
+    state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
+    update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
+    state, _ = update(state, params)  # compile
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, _ = update(state, params)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    wall = statistics.median(times)
+    return dict(
+        devices=shards,
+        update_s=wall,
+        env_steps_per_s=config.batch_size / wall,
+        training_s=config.num_updates * wall,
+        total_env_steps=config.num_updates * config.batch_size,
+    )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.split("\n")[1])
     p.add_argument("--lines", type=int, default=1024)
@@ -85,7 +124,19 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--devices", type=int, default=None, help="XLA host devices (default: cores)")
+    p.add_argument("--trainer", action="store_true", help="time PPO updates of the defaults")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.trainer:
+        r = trainer_benchmark(args.repeats)
+        print(
+            f"PPO update of the defaults on {r['devices']} device(s): {r['update_s']:.2f} s "
+            f"(median of {args.repeats}), {r['env_steps_per_s']:,.0f} env steps/s; "
+            f"{r['total_env_steps'] / 1e6:.1f} M steps would train in "
+            f"{r['training_s'] / 60:.1f} min (compilation excluded)"
+        )
+        return 0
     r = benchmark(args.lines, args.steps, args.repeats, args.dt)
     print(
         f"{r['lines']} lines on {r['devices']} device(s), dt={r['dt']} s: "
