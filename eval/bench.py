@@ -48,6 +48,17 @@ def _roll(params, steps: int):
     return jax.jit(roll)
 
 
+def _median_wall(step, carry, repeats: int) -> float:
+    """Median wall seconds of `carry = step(carry)` over `repeats` calls (after one to compile)."""
+    carry = jax.block_until_ready(step(carry))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        carry = jax.block_until_ready(step(carry))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
     """Median simulated seconds per wall second (and line-ticks per second)."""
     params = env.make_params(dt=dt)
@@ -62,15 +73,7 @@ def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
         NamedSharding(Mesh(devices, ("lines",)), P(None, "lines")),
     )
     roll = _roll(params, steps)
-    state, _ = roll(state, actions)  # compile
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, out = roll(state, actions)
-        jax.block_until_ready(out)
-        times.append(time.perf_counter() - t0)
-    wall = statistics.median(times)
+    wall = _median_wall(lambda s: roll(s, actions)[0], state, repeats)
     sim_s = lines * steps * params.cfg.control_s
     return dict(
         lines=lines,
@@ -99,15 +102,7 @@ def trainer_benchmark(repeats: int, config=None) -> dict:
     shards = ppo.line_shards(config)
     state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
     update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
-    state, _ = update(state, params)  # compile
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, _ = update(state, params)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
-    wall = statistics.median(times)
+    wall = _median_wall(lambda s: update(s, params)[0], state, repeats)
     return dict(
         devices=shards,
         update_s=wall,
