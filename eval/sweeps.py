@@ -6,10 +6,12 @@ Usage:
         [--plot PNG] [--no-progress]
 
 Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
-``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`); the
-grid is the product of their values. Every (grid point, trace) pair is one line:
-the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped
-replay, so the whole sweep compiles once. A line's metrics equal those of
+``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`) or the
+warm-up ``warmup_s`` (where the boxes stand when the trace starts, the box phase);
+the grid is the product of their values. Every (grid point, trace) pair is one
+line: the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped
+replay, so the whole sweep compiles once per warm-up (a static setting: it sets
+the length of the warm-up loop). A line's metrics equal those of
 ``python -m eval.run`` with the same options and seed. Without ``--trace`` the
 seven validation traces shipped with the package are run.
 """
@@ -37,6 +39,9 @@ from packline import metrics as mt
 from packline import scenarios as sc
 from packline.config import SCENARIO_RANGES, EnvConfig
 
+# Static settings (EnvConfig fields) a sweep may vary: one compilation per value.
+STATIC_SWEEPABLE = ("warmup_s",)
+
 
 def parse_set(text: str) -> tuple[str, list[float]]:
     """``NAME=V1,V2,...`` as (name, values); ValueError naming what is wrong."""
@@ -44,25 +49,36 @@ def parse_set(text: str) -> tuple[str, list[float]]:
     name = name.strip()
     if not eq or not name or not values.strip():
         raise ValueError(f"--set {text!r}: expected NAME=V1,V2,...")
-    if name in {f.name for f in dataclasses.fields(EnvConfig)}:
+    if name in {f.name for f in dataclasses.fields(EnvConfig)} - set(STATIC_SWEEPABLE):
         raise ValueError(
             f"--set {name}: a static setting (it fixes shapes or the tick), not an array "
-            "parameter; run eval.run once per value instead"
+            f"parameter; of the static settings only {', '.join(STATIC_SWEEPABLE)} can be "
+            "swept (run eval.run once per value instead)"
         )
     if name in SCENARIO_RANGES:
         raise ValueError(f"--set {name}: a randomisation range, without effect on a trace")
     scalars = sweepable()
-    if name not in scalars:
+    if name not in scalars and name not in STATIC_SWEEPABLE:
         shape = getattr(_reference(), name, None)
         if shape is not None:
             raise ValueError(f"--set {name}: an array of shape {jnp.shape(shape)}, not a scalar")
-        raise ValueError(f"--set {name}: unknown machine parameter; one of {', '.join(scalars)}")
+        raise ValueError(
+            f"--set {name}: unknown machine parameter; one of {', '.join(scalars)}, "
+            f"or the static {', '.join(STATIC_SWEEPABLE)}"
+        )
     try:
         out = [float(v) for v in values.split(",")]
     except ValueError:
         raise ValueError(f"--set {name}: {values!r} is not a list of numbers") from None
     if not all(np.isfinite(out)):
         raise ValueError(f"--set {name}: every value must be finite, got {values!r}")
+    if name in STATIC_SWEEPABLE:
+        for v in out:  # EnvConfig's own check: positive, whole control steps
+            try:
+                dataclasses.replace(EnvConfig(), **{name: v})
+            except ValueError as err:
+                raise ValueError(f"--set {name}: {err}") from None
+        return name, out
     kind = jnp.asarray(getattr(_reference(), name)).dtype.kind
     if kind == "b" and not set(out) <= {0.0, 1.0}:
         raise ValueError(f"--set {name}: a flag, 0 or 1, got {values!r}")
@@ -137,18 +153,37 @@ def run_lines(sweeper, lines: list[tuple], chunk: int, seed: int, progress: bool
     return out
 
 
+def _split(point: dict) -> tuple[dict, dict]:
+    """A grid point's static settings (EnvConfig fields) and its machine overrides."""
+    static = {k: v for k, v in point.items() if k in STATIC_SWEEPABLE}
+    return static, {k: v for k, v in point.items() if k not in static}
+
+
 def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dict]:
-    """Rows of (grid point, trace) metrics with the constraint checks."""
+    """Rows of (grid point, trace) metrics with the constraint checks.
+
+    Lines that share their static settings (the warm-up) run together; each such
+    group compiles once.
+    """
     over = {"delta_s": spec.delta_s, **spec.env_overrides}
-    cfg, base, capacity = replay_setup(traces, over, args.dt, args.warmup)
+    groups: dict[tuple, list[int]] = {}
     lines, meta = [], []
     for point in points:
+        static, machine = _split(point)
+        warmup = static.get("warmup_s", args.warmup)
+        cfg, base, capacity = replay_setup(traces, over, args.dt, warmup)
         for trace in traces:
-            params = runs.trace_params(trace, cfg, capacity, **{**base, **point})
+            params = runs.trace_params(trace, cfg, capacity, **{**base, **machine})
+            groups.setdefault(tuple(sorted(static.items())), []).append(len(lines))
             lines.append((params, sc.replay_steps(trace.times_s, params.cfg)))
             meta.append((point, trace, float(params.a_max)))
-    chunk = max(1, min(args.chunk, len(lines)))
-    metrics = run_lines(make_sweeper(spec.make), lines, chunk, args.seed, not args.no_progress)
+    sweeper = make_sweeper(spec.make)
+    metrics: list = [None] * len(lines)
+    for members in groups.values():
+        chunk = max(1, min(args.chunk, len(members)))
+        part = [lines[i] for i in members]
+        for i, m in zip(members, run_lines(sweeper, part, chunk, args.seed, not args.no_progress)):
+            metrics[i] = m
     rows = []
     for (point, trace, a_max), m in zip(meta, metrics):
         if m["products_detected"] != len(trace):
@@ -194,22 +229,40 @@ SUMMARY_COLUMNS = (
 )
 
 
-def format_sweep(summaries: list[dict], names: list[str], title: str) -> str:
-    """One line per grid point: swept values, totals, and counts of traces."""
+def total_summary(summaries: list[dict]) -> dict:
+    """The points' summaries added up (mean |a_B| averaged over their traces)."""
+    out = {k: sum(s[k] for s in summaries) for k, _ in SUMMARY_COLUMNS}
+    out["traces"] = sum(s["traces"] for s in summaries)
+    out["mean_abs_accel"] = sum(s["mean_abs_accel"] * s["traces"] for s in summaries) / max(
+        out["traces"], 1
+    )
+    return out
+
+
+def _cells(s: dict) -> list[str]:
+    n = s["traces"]
+    cells = []
+    for key, _ in SUMMARY_COLUMNS:
+        v = s[key]
+        if key == "mean_abs_accel":
+            cells.append(f"{1000.0 * v:.2f}")
+        elif key in ("performance_ok", "accel_ok", "constraints_met", "traces_with_partial"):
+            cells.append(f"{v}/{n}")
+        else:
+            cells.append(str(v))
+    return cells
+
+
+def format_sweep(summaries: list[dict], names: list[str], title: str, total: bool = False) -> str:
+    """One line per grid point: swept values, totals, and counts of traces.
+
+    With ``total``, a last line adds the points up (a box-phase sweep: one machine
+    over several warm-ups).
+    """
     head = [*names, *[label for _, label in SUMMARY_COLUMNS]]
-    lines = []
-    for s in summaries:
-        n = s["traces"]
-        cells = [f"{s[k]:g}" for k in names]
-        for key, _ in SUMMARY_COLUMNS:
-            v = s[key]
-            if key == "mean_abs_accel":
-                cells.append(f"{1000.0 * v:.2f}")
-            elif key in ("performance_ok", "accel_ok", "constraints_met", "traces_with_partial"):
-                cells.append(f"{v}/{n}")
-            else:
-                cells.append(str(v))
-        lines.append(cells)
+    lines = [[*[f"{s[k]:g}" for k in names], *_cells(s)] for s in summaries]
+    if total:
+        lines.append(["all", *[""] * (len(names) - 1), *_cells(total_summary(summaries))])
     return "\n".join([title, *tables.aligned(head, lines)])
 
 
@@ -249,7 +302,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
     p.add_argument(
-        "--warmup", type=float, default=EnvConfig.warmup_s, help="warm-up [s], as eval.run"
+        "--warmup",
+        type=float,
+        default=None,
+        help=f"warm-up [s], as eval.run (default {EnvConfig.warmup_s:g}; to sweep it, "
+        "--set warmup_s=...)",
     )
     p.add_argument("--chunk", type=int, default=16, help="lines per compiled call (default 16)")
     p.add_argument("--json", metavar="OUT", help="write {rows, points} as JSON")
@@ -265,6 +322,11 @@ def main(argv=None) -> int:
             raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
         sets = [parse_set(s) for s in args.set]
         points = grid(sets)
+        swept_warmup = any(n == "warmup_s" for n, _ in sets)
+        if swept_warmup and args.warmup is not None:
+            raise ValueError("give the warm-up by --warmup or by --set warmup_s, not both")
+        if args.warmup is None:
+            args.warmup = EnvConfig.warmup_s
         spec = ec.parse(args.controller)
         rows = sweep(spec, load_traces(args.trace), points, args)
     except ValueError as err:
@@ -272,12 +334,17 @@ def main(argv=None) -> int:
         return 2
     names = [n for n, _ in sets]
     summaries = point_summaries(rows, points)
-    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={args.warmup:g} s"
+    warm = "swept" if swept_warmup else f"{args.warmup:g} s"
+    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={warm}"
     title += f"  ({len(rows)} lines)"
-    print(format_sweep(summaries, names, title))
+    phases = names == ["warmup_s"] and len(points) > 1  # one machine over box phases
+    print(format_sweep(summaries, names, title, total=phases))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"rows": rows, "points": summaries}, indent=2))
+        doc = {"rows": rows, "points": summaries}
+        if phases:
+            doc["total"] = total_summary(summaries)
+        Path(args.json).write_text(json.dumps(doc, indent=2))
     if args.plot:
         sweep_plot(summaries, names[0], title, Path(args.plot))
     return 0

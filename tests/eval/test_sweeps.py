@@ -76,9 +76,46 @@ def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
     assert sweeper._cache_size() == 1
 
 
+def test_a_box_phase_sweep_equals_eval_run_at_each_warmup_and_adds_up(tmp_path, capsys):
+    traces = _traces(tmp_path)
+    paths = [str(tmp_path / f"{t.name}.csv") for t in traces]
+    out = tmp_path / "phases.json"
+    argv = ["--controller", "constant", "--set", "warmup_s=60,63", "--trace", *paths]
+    assert es.main([*argv, "--warmup", "62", "--no-progress"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert es.main([*argv, "--json", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    rows = doc["rows"]
+    assert [(r["warmup_s"], r["name"]) for r in rows] == [
+        (60.0, "steady"),
+        (60.0, "stop"),
+        (63.0, "steady"),
+        (63.0, "stop"),
+    ]
+    capacity = sc.trace_capacity(max(int((t.lanes == 0).sum()) for t in traces))
+    runner = runs.make_runner(ec.parse("constant").make, 64)
+    for row in rows:
+        trace = next(t for t in traces if t.name == row["name"])
+        params = runs.trace_params(trace, EnvConfig(warmup_s=row["warmup_s"]), capacity)
+        want = runs.run_trace(runner, params, trace, 0, 0).metrics
+        for key in ("products_packed", "products_lost", "boxes_entered", "lost_partial_boxes"):
+            assert row[key] == want[key], (row["name"], row["warmup_s"], key)
+    # The warm-up moves the boxes against the trace, so the phases differ...
+    assert [r["products_packed"] for r in rows[:2]] != [r["products_packed"] for r in rows[2:]]
+    # ... and the last line adds them up.
+    assert "warm-up=swept" in text
+    last = text.strip().splitlines()[-1].split()
+    assert last[0] == "all" and int(last[1]) == doc["total"]["products_lost"]
+    assert doc["total"]["products_lost"] == sum(r["products_lost"] for r in rows)
+    assert doc["total"]["traces"] == 4
+
+
 @pytest.mark.parametrize(
     "text, needle",
     [
+        ("warmup_s=60.5", "whole multiple"),
+        ("warmup_s=0", "whole multiple"),
         ("delta_s", "NAME=V1"),
         ("=1,2", "NAME=V1"),
         ("dt=0.1", "static"),
