@@ -58,20 +58,18 @@ def insert(pool: ProductPool, put, det, lane, warm):
     cap = pool.active.shape[0]
     order = jnp.cumsum(put.astype(jnp.int32)) - 1
     slot = jnp.mod(pool.head + order, cap)
-    hit = put[:, None] & (jnp.arange(cap)[None, :] == slot[:, None])  # [N, P]
-    taken = jnp.any(hit & pool.active[None, :], axis=1)
-    hit = hit & ~taken[:, None]
-    new = jnp.any(hit, axis=0)
+    taken = put & pool.active[slot]
+    idx = jnp.where(put & ~taken, slot, cap)  # out of range: dropped (slots are distinct)
 
-    def pick(values, old):
-        return jnp.where(new, jnp.sum(jnp.where(hit, values[:, None], 0), axis=0), old)
+    def write(field, values):
+        return field.at[idx].set(values, mode="drop")
 
     pool = pool.replace(
-        active=pool.active | new,
-        det=pick(det, pool.det),
-        lane=pick(lane, pool.lane),
-        warm=jnp.where(new, jnp.any(hit & warm[:, None], axis=0), pool.warm),
-        last_try=jnp.where(new, NEVER, pool.last_try),
+        active=write(pool.active, True),
+        det=write(pool.det, det),
+        lane=write(pool.lane, lane),
+        warm=write(pool.warm, warm),
+        last_try=write(pool.last_try, NEVER),
         head=pool.head + jnp.sum(put).astype(jnp.int32),
     )
     lost = put & taken

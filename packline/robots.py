@@ -81,28 +81,38 @@ def window(params: EnvParams):
     return params.robot_x - params.place_half, params.robot_x + params.place_half
 
 
-def book(rb: Robots, onehot, pick, place, box, warm, det, lane, made) -> Robots:
-    """Append a booked cycle to the robot ``onehot`` (bool [4]; all False: none)."""
+def book(rb: Robots, r, ok, pick, place, box, warm, det, lane, made) -> Robots:
+    """Append a booked cycle to robot ``r`` (int32 []) if ``ok`` (bool []).
+
+    The queue fields are written in place at the robot's tail slot (a scatter of
+    one element; an update with ``ok`` False is dropped), not rewritten whole.
+    """
     q = rb.q_pick.shape[1]
-    slot = onehot[:, None] & (jnp.arange(q)[None, :] == jnp.mod(rb.q_tail, q)[:, None])
+    onehot = (jnp.arange(N_ROBOTS) == r) & ok
+    row = jnp.where(ok, r, N_ROBOTS)  # out of range: dropped
+    col = jnp.mod(rb.q_tail[jnp.minimum(r, N_ROBOTS - 1)], q)
+
+    def put(field, value):
+        return field.at[row, col].set(value, mode="drop")
+
     return rb.replace(
         free=jnp.where(onehot, place, rb.free),
         cycles=rb.cycles + onehot.astype(jnp.int32),
-        q_pick=jnp.where(slot, pick, rb.q_pick),
-        q_place=jnp.where(slot, place, rb.q_place),
-        q_box=jnp.where(slot, box, rb.q_box),
-        q_warm=jnp.where(slot, warm, rb.q_warm),
-        q_det=jnp.where(slot, det, rb.q_det),
-        q_lane=jnp.where(slot, lane, rb.q_lane),
-        q_made=jnp.where(slot, made, rb.q_made),
+        q_pick=put(rb.q_pick, pick),
+        q_place=put(rb.q_place, place),
+        q_box=put(rb.q_box, box),
+        q_warm=put(rb.q_warm, warm),
+        q_det=put(rb.q_det, det),
+        q_lane=put(rb.q_lane, lane),
+        q_made=put(rb.q_made, made),
         q_tail=rb.q_tail + onehot.astype(jnp.int32),
     )
 
 
 def _head(rb: Robots, field):
+    """Each robot's entry of ``field`` (int/bool [4, Q]) at its queue head, [4]."""
     q = field.shape[1]
-    sel = jnp.arange(q)[None, :] == jnp.mod(rb.q_head, q)[:, None]
-    return jnp.sum(jnp.where(sel, field, 0), axis=1)
+    return jnp.take_along_axis(field, jnp.mod(rb.q_head, q)[:, None], axis=1)[:, 0]
 
 
 def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
@@ -124,7 +134,7 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     layers = params.robot_layer[:, None] == jnp.arange(2)[None, :]
     sub = jnp.sum(hit[:, :, None] & layers[:, None, :], axis=0).astype(jnp.int32)
     boxes = boxes.replace(reserved=boxes.reserved - sub)
-    warm = _head(rb, rb.q_warm.astype(jnp.int32)) > 0
+    warm = _head(rb, rb.q_warm)
     place = _head(rb, rb.q_place)
     rb2 = rb.replace(
         hand=rb.hand | take,

@@ -37,13 +37,15 @@ def cycle_ticks(rb: rbt.Robots, seed, params: EnvParams, tk: Ticks) -> jnp.ndarr
 
 
 def _select(pool: pr.ProductPool, tick, tk: Ticks):
-    """The product to plan next: one-hot bool [P] and whether there is one."""
+    """The product to plan next: its slot (int32 []) and whether there is one."""
     eligible = pool.active & (tick >= pool.det + tk.plan)
     since = jnp.clip(tick - pool.last_try, 0, 4095)
     age = jnp.clip(tick - pool.det, 0, 4095)
     key = jnp.where(eligible, since * 4096 + age, -1)
-    i = jnp.argmax(key)
-    return jnp.arange(key.shape[0]) == i, jnp.any(eligible)
+    # argmax (the first slot of the largest key) as two plain reductions, which XLA's
+    # CPU backend runs far faster than its (value, index) reduction.
+    first = jnp.min(jnp.where(key == jnp.max(key), jnp.arange(key.shape[0]), key.shape[0]))
+    return first, jnp.any(eligible)
 
 
 def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
@@ -62,10 +64,8 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
     Returns:
         (pool, robots, boxes).
     """
-    sel, any_p = _select(pool, tick, tk)
-    det = jnp.sum(jnp.where(sel, pool.det, 0))
-    lane = jnp.sum(jnp.where(sel, pool.lane, 0))
-    warm = jnp.any(sel & pool.warm)
+    i, any_p = _select(pool, tick, tk)
+    det, lane, warm = pool.det[i], pool.lane[i], pool.warm[i]
     room = (rb.q_tail - rb.q_head) < rb.q_pick.shape[1]
     pick = jnp.maximum(jnp.maximum(det + tk.enter, rb.free + tk.pick), tick + tk.pick)
     can_pick = (pick <= det + tk.exit) & room
@@ -83,16 +83,15 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
     )
     valid = can_pick & ok_box & any_p
     r = jnp.argmax(valid)
-    chosen = (jnp.arange(N_ROBOTS) == r) & jnp.any(valid)
     start = pick[r] - tk.pick
     end = start + cycle_ticks(rb, seed, params, tk)[r]
     box_sel = onehot[r] & jnp.any(valid)
     box = jnp.sum(jnp.where(box_sel, boxes.index, 0))
-    rb = rbt.book(rb, chosen, pick[r], end, box, warm, det, lane, tick)
+    rb = rbt.book(rb, r, jnp.any(valid), pick[r], end, box, warm, det, lane, tick)
     boxes = bx.reserve(boxes, box_sel, params.robot_layer[r], end)
-    pool = pool.replace(
-        active=pool.active & ~(sel & jnp.any(valid)),
-        last_try=jnp.where(sel & any_p, tick, pool.last_try),
+    pool = pool.replace(  # one slot written in place
+        active=pool.active.at[i].set(pool.active[i] & ~jnp.any(valid)),
+        last_try=pool.last_try.at[i].set(jnp.where(any_p, tick, pool.last_try[i])),
     )
     return pool, rb, boxes
 
