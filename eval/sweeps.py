@@ -172,9 +172,10 @@ def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dic
         static, machine = _split(point)
         warmup = static.get("warmup_s", args.warmup)
         cfg, base, capacity = replay_setup(traces, over, args.dt, warmup)
+        group = groups.setdefault(tuple(sorted(static.items())), [])
         for trace in traces:
             params = runs.trace_params(trace, cfg, capacity, **{**base, **machine})
-            groups.setdefault(tuple(sorted(static.items())), []).append(len(lines))
+            group.append(len(lines))
             lines.append((params, sc.replay_steps(trace.times_s, params.cfg)))
             meta.append((point, trace, float(params.a_max)))
     sweeper = make_sweeper(spec.make)
@@ -229,16 +230,6 @@ SUMMARY_COLUMNS = (
 )
 
 
-def total_summary(summaries: list[dict]) -> dict:
-    """The points' summaries added up (mean |a_B| averaged over their traces)."""
-    out = {k: sum(s[k] for s in summaries) for k, _ in SUMMARY_COLUMNS}
-    out["traces"] = sum(s["traces"] for s in summaries)
-    out["mean_abs_accel"] = sum(s["mean_abs_accel"] * s["traces"] for s in summaries) / max(
-        out["traces"], 1
-    )
-    return out
-
-
 def _cells(s: dict) -> list[str]:
     n = s["traces"]
     cells = []
@@ -253,16 +244,18 @@ def _cells(s: dict) -> list[str]:
     return cells
 
 
-def format_sweep(summaries: list[dict], names: list[str], title: str, total: bool = False) -> str:
+def format_sweep(
+    summaries: list[dict], names: list[str], title: str, total: dict | None = None
+) -> str:
     """One line per grid point: swept values, totals, and counts of traces.
 
-    With ``total``, a last line adds the points up (a box-phase sweep: one machine
-    over several warm-ups).
+    ``total`` (a summary of all rows, for a box-phase sweep: one machine over
+    several warm-ups) adds a last line.
     """
     head = [*names, *[label for _, label in SUMMARY_COLUMNS]]
     lines = [[*[f"{s[k]:g}" for k in names], *_cells(s)] for s in summaries]
-    if total:
-        lines.append(["all", *[""] * (len(names) - 1), *_cells(total_summary(summaries))])
+    if total is not None:
+        lines.append(["all", *[""] * (len(names) - 1), *_cells(total)])
     return "\n".join([title, *tables.aligned(head, lines)])
 
 
@@ -337,13 +330,15 @@ def main(argv=None) -> int:
     warm = "swept" if swept_warmup else f"{args.warmup:g} s"
     title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={warm}"
     title += f"  ({len(rows)} lines)"
-    phases = names == ["warmup_s"] and len(points) > 1  # one machine over box phases
-    print(format_sweep(summaries, names, title, total=phases))
+    # One machine over box phases: add them up (the empty point matches every row).
+    phases = names == ["warmup_s"] and len(points) > 1
+    total = point_summaries(rows, [{}])[0] if phases else None
+    print(format_sweep(summaries, names, title, total))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         doc = {"rows": rows, "points": summaries}
-        if phases:
-            doc["total"] = total_summary(summaries)
+        if total is not None:
+            doc["total"] = total
         Path(args.json).write_text(json.dumps(doc, indent=2))
     if args.plot:
         sweep_plot(summaries, names[0], title, Path(args.plot))
