@@ -82,15 +82,16 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
         params,
     )
     valid = can_pick & ok_box & any_p
+    found = jnp.any(valid)
     r = jnp.argmax(valid)
     start = pick[r] - tk.pick
     end = start + cycle_ticks(rb, seed, params, tk)[r]
-    box_sel = onehot[r] & jnp.any(valid)
+    box_sel = onehot[r] & found
     box = jnp.sum(jnp.where(box_sel, boxes.index, 0))
-    rb = rbt.book(rb, r, jnp.any(valid), pick[r], end, box, warm, det, lane, tick)
+    rb = rbt.book(rb, r, found, pick[r], end, box, warm, det, lane, tick)
     boxes = bx.reserve(boxes, box_sel, params.robot_layer[r], end)
     pool = pool.replace(  # one slot written in place
-        active=pool.active.at[i].set(pool.active[i] & ~jnp.any(valid)),
+        active=pool.active.at[i].set(pool.active[i] & ~found),
         last_try=pool.last_try.at[i].set(jnp.where(any_p, tick, pool.last_try[i])),
     )
     return pool, rb, boxes
