@@ -12,6 +12,8 @@ from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 
+import jax.numpy as jnp
+
 from packline import controllers as pc
 from packline import env
 
@@ -118,7 +120,10 @@ def _rl(path: Path) -> ControllerSpec:
 
     def make(params):
         def act(state, p):
-            return policy.act(env.observe(state, p), p)
+            obs = env.observe(state, p)
+            if policy.actor_state:  # a diagnostic policy that reads the hidden line
+                obs = jnp.concatenate([obs, env.actor_extra(state, p)])
+            return policy.act(obs, p)
 
         return act
 

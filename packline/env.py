@@ -72,6 +72,23 @@ def critic_extra(state: EnvState, params: EnvParams) -> jnp.ndarray:
     return pv.features(state, ticks(params).delay_steps, params)
 
 
+def actor_extra_dim(params: EnvParams) -> int:
+    """Length of :func:`actor_extra`: the first features of :func:`critic_extra`."""
+    return pv.state_feature_count(params.cfg)
+
+
+def actor_extra(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """The line's hidden state, float32 [actor_extra_dim] (not the spec's observation).
+
+    Box fills, unassigned products, robot queues and commands in flight at k,
+    without the scenario's future: what a policy trained with
+    ``PPOConfig.actor_state`` reads after the observation, a diagnostic of how much
+    the spec's observation leaves out. Equal to ``critic_extra(state,
+    params)[:actor_extra_dim(params)]``.
+    """
+    return pv.state_features(state, ticks(params).delay_steps, params)
+
+
 def speed_of_action(action, params: EnvParams) -> jnp.ndarray:
     """Map an action in [-1, 1] linearly to [v_min, v_max]."""
     return params.v_min + (action + 1.0) * 0.5 * (params.v_max - params.v_min)

@@ -5,7 +5,9 @@ full state of the line and on the randomised scenario's coming inflow (an
 input-dependent baseline: the inflow is an exogenous input, so conditioning the
 baseline on it keeps the policy gradient unbiased and removes the variance the
 unpredictable stoppages add). The policy still sees only the observation of the
-spec. Features, float32 [feature_count(cfg)], roughly in [-1, 1] or small counts:
+spec, unless trained with ``PPOConfig.actor_state`` (a diagnostic, not the spec's
+observation): then it also reads the hidden line (:func:`state_features`), never
+the future. Features, float32 [feature_count(cfg)], roughly in [-1, 1] or small counts:
 
 - every box in the machine, oldest first: present, position from infeed to
   checkout, bottom and top layer placed or reserved / slots, pattern (B x 5);
@@ -33,17 +35,14 @@ PRODUCT_BINS = 13  # 0.5 m bins over the product belt
 BOX_FEATURES = 5
 
 
+def state_feature_count(cfg: EnvConfig) -> int:
+    """Length of :func:`state_features`: the line's hidden state, no future."""
+    return cfg.box_capacity * BOX_FEATURES + PRODUCT_BINS + 2 * N_ROBOTS + cfg.max_delay_steps + 1
+
+
 def feature_count(cfg: EnvConfig) -> int:
     """Length of :func:`features` for a line of static config ``cfg``."""
-    return (
-        cfg.box_capacity * BOX_FEATURES
-        + PRODUCT_BINS
-        + 2 * N_ROBOTS
-        + cfg.max_delay_steps
-        + 1
-        + 4 * FUTURE_S
-        + 2
-    )
+    return state_feature_count(cfg) + 4 * FUTURE_S + 2
 
 
 def _boxes(boxes, travel, params: EnvParams) -> jnp.ndarray:
@@ -90,8 +89,12 @@ def _future_inflow(inflow: sc.InflowState, tick, params: EnvParams) -> jnp.ndarr
     return jnp.where(params.scenario.use_trace, 0.0, out)
 
 
-def features(state, delay_steps, params: EnvParams) -> jnp.ndarray:
-    """Critic features of a line at its control instant, float32 [feature_count(cfg)].
+def state_features(state, delay_steps, params: EnvParams) -> jnp.ndarray:
+    """The line's hidden state at its control instant, float32 [state_feature_count(cfg)].
+
+    Box fills, unassigned products, robot queues and the commands in flight: what
+    the machine knows at k, without the scenario's future. The first features of
+    :func:`features`.
 
     Args:
         state: :class:`packline.env.EnvState`.
@@ -104,6 +107,20 @@ def features(state, delay_steps, params: EnvParams) -> jnp.ndarray:
             _boxes(state.boxes, state.travel, params),
             _products_and_robots(state.products, state.robots, tick, params),
             _commands(state.commands, state.step, delay_steps, params),
-            _future_inflow(state.inflow, tick, params),
         ]
     ).astype(jnp.float32)
+
+
+def features(state, delay_steps, params: EnvParams) -> jnp.ndarray:
+    """Critic features of a line at its control instant, float32 [feature_count(cfg)].
+
+    :func:`state_features` followed by the scenario's coming inflow.
+
+    Args:
+        state: :class:`packline.env.EnvState`.
+        delay_steps: int32 [] (gamma + delta) / dk.
+        params: machine parameters.
+    """
+    tick = state.step * params.cfg.ticks_per_step
+    future = _future_inflow(state.inflow, tick, params)
+    return jnp.concatenate([state_features(state, delay_steps, params), future]).astype(jnp.float32)

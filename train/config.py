@@ -27,6 +27,10 @@ _FLAG_ALIASES = {
     "total_env_steps": "--total-steps",
 }
 
+# Options added after policies were shipped: left out of `to_dict` at their default,
+# so a retrained default policy's file stays byte for byte the shipped one.
+_LATE_DEFAULTS = {"actor_state": False}
+
 _HELP = {
     "gamma_s": "control delay gamma [s]",
     "delta_s": "planned delay delta [s]",
@@ -61,6 +65,10 @@ _HELP = {
     "hidden_sizes": "hidden layer widths (shared by actor and critic MLPs)",
     "privileged_critic": "the critic also sees the env's critic_extra features (packline: "
     "the hidden line and the scenario's next 20 s of inflow); the policy never does",
+    "actor_state": "the actor also reads the env's actor_extra features after the "
+    "observation (packline: the hidden line, box fills, products, robot queues, commands "
+    "in flight; never the future); a diagnostic, not the spec's observation; needs "
+    "--privileged-critic",
     "ff_prior": "the actor's mean is the env's feed_forward_action of the observation "
     "(packline: the matched speed of the measured inflow) plus the MLP's output",
     "init_log_std": "initial log std of the Gaussian policy",
@@ -98,6 +106,12 @@ class PPOConfig:
         privileged_critic: asymmetric actor-critic: the critic's input is the
             observation followed by the env's `critic_extra(state, params)`
             (training only; the policy acts on the observation alone).
+        actor_state: the actor's input is the observation followed by the env's
+            `actor_extra(state, params)`, which must be the first features of
+            `critic_extra` (needs `privileged_critic`); the policy then needs the
+            line's hidden state to act. A diagnostic of what the observation
+            leaves out, off by default (and then left out of `to_dict`, so the
+            files of runs made before it existed stay byte for byte the same).
         ff_prior: residual policy: the Gaussian is over the action minus the
             env's `feed_forward_action(raw obs, params)`, so the untrained actor
             (mean near 0) starts as that feed-forward; the env receives
@@ -148,6 +162,7 @@ class PPOConfig:
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -2.0
     privileged_critic: bool = True
+    actor_state: bool = False
     ff_prior: bool = False
     # Pre-processing.
     reward_scale: float = 1.0
@@ -168,6 +183,8 @@ class PPOConfig:
                 f"num_envs * rollout_len = {self.batch_size} is not divisible by "
                 f"num_minibatches = {self.num_minibatches}"
             )
+        if self.actor_state and not self.privileged_critic:
+            raise ValueError("actor_state needs privileged_critic (the actor reads its prefix)")
         for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -203,9 +220,12 @@ class PPOConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-compatible dict of all fields."""
+        """JSON-compatible dict of all fields (the late options only if set)."""
         d = dataclasses.asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        for name, default in _LATE_DEFAULTS.items():
+            if d[name] == default:
+                del d[name]
         return d
 
     def to_json(self) -> str:

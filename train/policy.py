@@ -47,6 +47,8 @@ class Policy:
             input may be longer (privileged critic features after it).
         ff_prior: the action is packline's feed-forward action of the
             observation plus the actor's mean (static; see `PPOConfig.ff_prior`).
+        actor_state: the actor's input is the observation followed by the env's
+            `actor_extra` (static; see `PPOConfig.actor_state`).
     """
 
     params: Any
@@ -58,6 +60,7 @@ class Policy:
     config_json: str = struct.field(pytree_node=False)
     actor_dim: int = struct.field(pytree_node=False, default=0)
     ff_prior: bool = struct.field(pytree_node=False, default=False)
+    actor_state: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def env_overrides(self) -> dict[str, Any]:
@@ -122,6 +125,7 @@ def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
         config_json=config.to_json(),
         actor_dim=networks.actor_input_dim(params),
         ff_prior=bool(config.ff_prior),
+        actor_state=bool(config.actor_state),
     )
 
 

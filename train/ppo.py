@@ -83,11 +83,15 @@ def trace_count(env, config: PPOConfig) -> int:
 
 
 def input_dims(env, env_params, config: PPOConfig) -> tuple[int, int]:
-    """(observation size, trainer input size: plus the critic's privileged features).
+    """(actor input size, trainer input size: plus the critic's privileged features).
+
+    The actor reads the observation, followed with `config.actor_state` by the
+    env's `actor_extra` (the first `actor_extra_dim` features of `critic_extra`).
 
     Raises:
         ValueError: `config.privileged_critic` with an env that has no
-            `critic_extra`, or `config.ff_prior` without `feed_forward_action`.
+            `critic_extra`, `config.actor_state` with one that has no
+            `actor_extra`, or `config.ff_prior` without `feed_forward_action`.
     """
     obs_dim = env.obs_dim(env_params)
     if config.ff_prior and not hasattr(env, "feed_forward_action"):
@@ -96,12 +100,17 @@ def input_dims(env, env_params, config: PPOConfig) -> tuple[int, int]:
         return obs_dim, obs_dim
     if not hasattr(env, "critic_extra"):
         raise ValueError(f"privileged_critic: env {env.__name__} has no critic_extra")
-    return obs_dim, obs_dim + env.critic_extra_dim(env_params)
+    input_dim = obs_dim + env.critic_extra_dim(env_params)
+    if not config.actor_state:
+        return obs_dim, input_dim
+    if not hasattr(env, "actor_extra"):
+        raise ValueError(f"actor_state: env {env.__name__} has no actor_extra")
+    return obs_dim + env.actor_extra_dim(env_params), input_dim
 
 
-def make_network(config: PPOConfig, obs_dim: int | None = None) -> networks.ActorCritic:
-    """The actor-critic of `config`; its actor reads `obs_dim` inputs if privileged."""
-    actor_dim = obs_dim if config.privileged_critic else None
+def make_network(config: PPOConfig, actor_dim: int | None = None) -> networks.ActorCritic:
+    """The actor-critic of `config`; its actor reads `actor_dim` inputs if privileged."""
+    actor_dim = actor_dim if config.privileged_critic else None
     return networks.make_network(config.hidden_sizes, config.init_log_std, actor_dim)
 
 
@@ -137,8 +146,8 @@ def init_train_state(config: PPOConfig, env, env_params) -> TrainState:
     """Fresh parameters, optimiser state, normaliser and N freshly reset lines."""
     key = jax.random.PRNGKey(config.seed)
     key, k_net, k_env = jax.random.split(key, 3)
-    obs_dim, input_dim = input_dims(env, env_params, config)
-    params = networks.init_params(make_network(config, obs_dim), k_net, input_dim)
+    actor_dim, input_dim = input_dims(env, env_params, config)
+    params = networks.init_params(make_network(config, actor_dim), k_net, input_dim)
     rollout_state = init_rollout_state(
         k_env, config.num_envs, env=env, env_params=env_params, config=config
     )

@@ -167,3 +167,32 @@ def test_warmup_is_an_option_and_is_refused_off_the_step(tmp_path, capsys):
     assert out["61"]["products_detected"] == 100  # the warm-up is left out of every metric
     assert er.main([*base, "--warmup", "0.5"]) == 2
     assert "warmup_s=0.5 must be a whole multiple" in capsys.readouterr().err
+
+
+def test_actor_state_policy_reads_the_hidden_line(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from packline import env
+    from packline.config import EnvConfig
+    from train import ppo
+    from train.config import PPOConfig
+    from train.normalize import init_norm
+    from train.policy import load_policy, save_policy
+
+    cfg = PPOConfig(actor_state=True, hidden_sizes=(8,), history=3)
+    p = env.make_params(EnvConfig(history=3, warmup_s=10.0), **cfg.env_kwargs)
+    actor_dim, input_dim = ppo.input_dims(env, p, cfg)
+    assert actor_dim == env.obs_dim(p) + env.actor_extra_dim(p) < input_dim
+    net = ppo.make_network(cfg, actor_dim)
+    params = ppo.networks.init_params(net, jax.random.PRNGKey(0), input_dim)
+    path = save_policy(str(tmp_path / "state.msgpack"), params, init_norm(input_dim), cfg)
+    act = ec.parse(f"rl:{path}").make(p)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3), p)
+    state = jax.jit(env.step)(state, jnp.float32(0.2), p)[0]
+    pol = load_policy(path)
+    full = jnp.concatenate([env.observe(state, p), env.actor_extra(state, p)])
+    np.testing.assert_allclose(act(state, p), pol.act(full, p), rtol=1e-6)
+    with pytest.raises(ValueError, match="expects observations"):
+        pol.act(env.observe(state, p), p)

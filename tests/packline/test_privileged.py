@@ -82,3 +82,11 @@ def test_trace_mode_has_no_future_inflow():
     blocks = _blocks(env.critic_extra(s, p), CFG)
     assert np.all(blocks[4] == 0.0) and np.all(blocks[5] == 0.0) and np.all(blocks[6] == 0.0)
     assert blocks[0].sum() > 0.0  # the line itself is still shown
+
+
+def test_actor_extra_is_the_hidden_line_the_critic_sees_first(state, params):
+    n = env.actor_extra_dim(params)
+    assert n == env.critic_extra_dim(params) - (4 * pv.FUTURE_S + 2)
+    actor = jax.jit(env.actor_extra)(state, params)
+    assert actor.shape == (n,) and actor.dtype == jnp.float32
+    np.testing.assert_array_equal(actor, env.critic_extra(state, params)[:n])

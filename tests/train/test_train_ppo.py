@@ -183,6 +183,54 @@ def test_privileged_critic_actor_reads_only_the_observation(tmp_path):
         pol.act(jnp.zeros((d + 4,)))
 
 
+def _toy_with_actor_extra():
+    """The toy env plus `actor_extra`: the first two critic features (level, sin)."""
+    toy = types.ModuleType("toy_with_actor_extra")
+    for name in dir(toy_env):
+        if not name.startswith("__"):
+            setattr(toy, name, getattr(toy_env, name))
+    toy.actor_extra_dim = lambda params: 2
+    toy.actor_extra = lambda state, params: toy_env.critic_extra(state, params)[:2]
+    return toy
+
+
+def test_actor_state_actor_reads_the_state_prefix_of_the_critic_features(tmp_path):
+    toy = _toy_with_actor_extra()
+    cfg = TINY.replace(privileged_critic=True, actor_state=True, total_env_steps=3 * 32)
+    result = ppo.train(cfg, env=toy, out_dir=str(tmp_path), progress=False, tensorboard=False)
+    d = toy_env.obs_dim(toy_env.make_params(**cfg.env_kwargs))
+    pol = load_policy(str(tmp_path / "policy.msgpack"))
+    assert pol.actor_state and pol.obs_dim == d + 2 and pol.config.actor_state
+    state = result.state
+    net = ppo.make_network(cfg, d + 2)
+    k_obs, k1, k2 = jax.random.split(jax.random.PRNGKey(1), 3)
+    obs = jax.random.normal(k_obs, (16, d + 2))
+
+    def actor(tail):
+        full = jnp.concatenate([obs, tail], axis=-1)
+        return net.apply(state.params, normalize(state.norm, full, cfg.obs_clip))[0]
+
+    base = jax.random.normal(k1, (16, 2))
+    np.testing.assert_array_equal(actor(base), actor(jax.random.normal(k2, (16, 2))))
+    other = obs.at[:, d:].add(1.0)  # the state features are the actor's input
+    moved = net.apply(state.params, normalize(state.norm, jnp.concatenate([other, base], -1)))
+    assert not np.allclose(moved[0], actor(base))
+    expected = np.clip(np.asarray(actor(base))[:, 0], -1.0, 1.0)
+    np.testing.assert_allclose(jax.vmap(pol.act)(obs), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_actor_state_needs_actor_extra_and_a_privileged_critic():
+    with pytest.raises(ValueError, match="actor_extra"):
+        ppo.train(
+            TINY.replace(privileged_critic=True, actor_state=True),
+            env=toy_env,
+            save=False,
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="privileged_critic"):
+        PPOConfig(actor_state=True, privileged_critic=False)
+
+
 def test_privileged_critic_needs_critic_extra():
     bare = types.ModuleType("bare_toy")
     for name in ("make_params", "reset", "observe", "step", "obs_dim"):
@@ -345,6 +393,11 @@ def test_config_flags_and_json():
     assert cfg.hidden_sizes == (16, 16) and cfg.total_env_steps == 1024 and cfg.seed == 7
     assert cfg.num_envs == PPOConfig().num_envs  # flags not given keep the base
     assert PPOConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    # A late option stays out of the JSON at its default (old files keep their bytes).
+    assert "actor_state" not in cfg.to_dict()
+    on = cfg.replace(actor_state=True)
+    assert on.to_dict()["actor_state"] is True
+    assert PPOConfig.from_dict(json.loads(on.to_json())) == on
     with pytest.raises(ValueError, match="unknown"):
         PPOConfig.from_dict({"bogus": 1})
     with pytest.raises(ValueError, match="divisible"):
