@@ -64,7 +64,8 @@ _HELP = {
     "max_grad_norm": "global gradient-norm clip",
     "hidden_sizes": "hidden layer widths (shared by actor and critic MLPs)",
     "privileged_critic": "the critic also sees the env's critic_extra features (packline: "
-    "the hidden line and the scenario's next 20 s of inflow); the policy never does",
+    "the hidden line and the scenario's next 20 s of inflow); the policy does not (but see "
+    "--actor-state)",
     "actor_state": "the actor also reads the env's actor_extra features after the "
     "observation (packline: the hidden line, box fills, products, robot queues, commands "
     "in flight; never the future); a diagnostic, not the spec's observation; needs "
