@@ -1,0 +1,227 @@
+"""Hand-built inflow traces: steady irregular inflow with an optional one-lane stoppage.
+
+A recorded trace mixes every kind of variation; a hand-built one isolates one.
+Each lane's detections are a renewal process of shifted-exponential gaps with a
+given mean rate and coefficient of variation (the validation traces' gaps have
+CV 0.23-0.25, and never come closer than the 0.34-s minimum headway). A
+stoppage holds one lane's detections for `stop_s` seconds from `stop_at_s`;
+the held products then follow faster than usual (by `catchup`, or at the
+minimum headway) until the lane has caught up with its undisturbed stream (the
+spec's "catch-up surge"), so a stoppage
+moves products in time and never drops one. For one seed, the traces of every
+stoppage length share the same undisturbed streams.
+
+Times are whole milliseconds (the CSV's resolution), so the headway holds
+exactly in the written file.
+
+    python -m packline.tracegen --out traces/stoppage --stop-s 0,3,5,8 --seeds 5
+
+writes ``traces/stoppage/stop_8s/stop8s_seed0.csv`` and so on, ready for
+``python -m eval.run --trace ...`` or ``python -m eval.sweeps --trace ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from packline import traces as tr
+
+
+@dataclasses.dataclass(frozen=True)
+class TraceSpec:
+    """What a hand-built trace holds.
+
+    Attributes:
+        rate_per_min: mean detections per minute of each lane.
+        cv: coefficient of variation of a lane's gaps (0: a regular stream).
+        duration_s: detections are drawn in [0, duration_s) (a catch-up surge
+            may run past it).
+        headway_s: minimum gap between two detections of one lane.
+        stop_lane: the lane that stops (0 or 1).
+        stop_at_s: when the stoppage starts.
+        stop_s: how long the lane detects nothing (0: no stoppage, and
+            `stop_at_s` is not used).
+        catchup: the held products' rate against the undisturbed one until the
+            lane has caught up (their gaps divided by it, never under the
+            headway); 0 sends them at the headway, as the training scenarios'
+            generator does. The default 1.15 is what the validation traces show:
+            8-10 products more than usual in the 30 s after a 5.4-8.4 s stoppage.
+    """
+
+    rate_per_min: float = 127.5
+    cv: float = 0.24
+    duration_s: float = 420.0
+    headway_s: float = 0.34
+    stop_lane: int = 0
+    stop_at_s: float = 240.0
+    stop_s: float = 0.0
+    catchup: float = 1.15
+
+    def check(self) -> None:
+        """Raises ValueError, naming the field, for a spec no trace can meet."""
+        if not self.headway_s > 0:
+            raise ValueError(f"headway_s must be > 0, got {self.headway_s}")
+        max_rate = 60.0 / self.headway_s
+        if not 0 < self.rate_per_min < max_rate:
+            raise ValueError(
+                f"rate_per_min must be in (0, {max_rate:.1f}) for a {self.headway_s} s "
+                f"headway, got {self.rate_per_min}"
+            )
+        mean_gap = 60.0 / self.rate_per_min
+        max_cv = (mean_gap - self.headway_s) / mean_gap
+        if not 0 <= self.cv <= max_cv:
+            raise ValueError(
+                f"cv must be in [0, {max_cv:.3f}] at {self.rate_per_min}/min with a "
+                f"{self.headway_s} s headway (shifted-exponential gaps), got {self.cv}"
+            )
+        if not self.duration_s > 0:
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+        if self.stop_lane not in (0, 1):
+            raise ValueError(f"stop_lane must be 0 or 1, got {self.stop_lane}")
+        if not (self.catchup == 0 or self.catchup > 1):
+            raise ValueError(f"catchup must be 0 (at the headway) or > 1, got {self.catchup}")
+        inside = 0 <= self.stop_at_s <= self.duration_s - self.stop_s
+        if self.stop_s < 0 or (self.stop_s > 0 and not inside):
+            raise ValueError(
+                f"the stoppage [{self.stop_at_s}, {self.stop_at_s + self.stop_s}) s must lie "
+                f"inside the trace [0, {self.duration_s}) s"
+            )
+
+
+def _lane_ms(rng: np.random.Generator, spec: TraceSpec) -> np.ndarray:
+    """One lane's undisturbed detection times, int64 [N] milliseconds."""
+    mean_ms = 60_000.0 / spec.rate_per_min
+    shift_ms = mean_ms * (1.0 - spec.cv)
+    n = int(math.ceil(spec.duration_s * 1000.0 / shift_ms)) + 1
+    gaps = np.rint(shift_ms + rng.exponential(mean_ms * spec.cv, size=n)).astype(np.int64)
+    times = int(rng.integers(0, int(mean_ms))) + np.concatenate([[0], np.cumsum(gaps[:-1])])
+    return times[times < int(round(spec.duration_s * 1000.0))]
+
+
+def _stop_ms(times: np.ndarray, spec: TraceSpec) -> np.ndarray:
+    """Holds the detections of [start, start + stop) and lets the lane catch up.
+
+    After the stoppage the held stream's gaps are divided by `spec.catchup`
+    (never under the headway; at the headway for 0) until it is back on its
+    undisturbed times.
+    """
+    ms = lambda s: int(round(s * 1000.0))  # noqa: E731
+    start, end, headway = ms(spec.stop_at_s), ms(spec.stop_at_s + spec.stop_s), ms(spec.headway_s)
+    out = times.copy()
+    first = int(np.searchsorted(times, start))
+    prev = None
+    for i in range(first, len(out)):
+        t = max(int(times[i]), end)
+        if prev is not None:
+            gap = int(times[i] - times[i - 1])
+            step = headway if spec.catchup == 0 else max(headway, int(gap / spec.catchup))
+            t = max(t, prev + step)
+        if t == times[i]:
+            break  # caught up: every later gap is the undisturbed one
+        out[i] = prev = t
+    return out
+
+
+def make_trace(seed: int, spec: TraceSpec = TraceSpec(), name: str | None = None) -> tr.Trace:
+    """A hand-built trace.
+
+    Args:
+        seed: draws both lanes' streams (lane 0 and 1 from independent child seeds).
+        spec: rates, irregularity and stoppage.
+        name: the trace's name (default ``stop{S}s_seed{seed}``).
+
+    Returns:
+        A `Trace` sorted by time, times whole milliseconds.
+
+    Raises:
+        ValueError: for a spec no trace can meet (see `TraceSpec.check`).
+    """
+    spec.check()
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)]
+    lanes_ms = [_lane_ms(rng, spec) for rng in rngs]
+    if spec.stop_s > 0:
+        lanes_ms[spec.stop_lane] = _stop_ms(lanes_ms[spec.stop_lane], spec)
+    times = np.concatenate(lanes_ms)
+    lanes = np.concatenate([np.full(len(t), k, dtype=np.int32) for k, t in enumerate(lanes_ms)])
+    order = np.lexsort((lanes, times))
+    name = name or f"stop{spec.stop_s:g}s_seed{seed}"
+    return tr.Trace(name=name, path="", times_s=times[order] / 1000.0, lanes=lanes[order])
+
+
+def write_trace(trace: tr.Trace, path: str | Path) -> Path:
+    """Writes `trace` as a ``time_s,lane`` CSV (millisecond resolution)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = "".join(f"{t:.3f},{int(lane)}\n" for t, lane in zip(trace.times_s, trace.lanes))
+    path.write_text("time_s,lane\n" + rows)
+    return path
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        msg = f"expected numbers separated by commas, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m packline.tracegen", description=__doc__.split("\n")[0]
+    )
+    d = TraceSpec()
+    p.add_argument("--out", required=True, help="folder; one sub-folder stop_{S}s per length")
+    p.add_argument("--stop-s", type=_floats, default=[0.0, 3.0, 5.0, 8.0], help="stoppage lengths")
+    p.add_argument("--seeds", type=int, default=5, help="traces per length (seeds 0..N-1)")
+    p.add_argument("--rate", type=float, default=d.rate_per_min, help="per lane [1/min]")
+    p.add_argument("--cv", type=float, default=d.cv, help="gaps' coefficient of variation")
+    p.add_argument("--duration", type=float, default=d.duration_s, help="trace length [s]")
+    p.add_argument("--stop-at", type=float, default=d.stop_at_s, help="stoppage start [s]")
+    p.add_argument("--stop-lane", type=int, default=d.stop_lane, help="lane that stops")
+    p.add_argument(
+        "--catchup",
+        type=float,
+        default=d.catchup,
+        help=f"rate factor of the held products after the stoppage (default {d.catchup:g}; "
+        "0: at the headway)",
+    )
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.seeds < 1:
+        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        for stop_s in args.stop_s:
+            spec = TraceSpec(
+                rate_per_min=args.rate,
+                cv=args.cv,
+                duration_s=args.duration,
+                stop_lane=args.stop_lane,
+                stop_at_s=args.stop_at,
+                stop_s=stop_s,
+                catchup=args.catchup,
+            )
+            folder = out / f"stop_{stop_s:g}s"
+            made = [make_trace(seed, spec) for seed in range(args.seeds)]
+            for trace in made:
+                write_trace(trace, folder / f"{trace.name}.csv")
+            products = sum(len(t) for t in made)
+            print(f"{folder}: {len(made)} traces, {products} products")
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
