@@ -159,6 +159,11 @@ def _split(point: dict) -> tuple[dict, dict]:
     return static, {k: v for k, v in point.items() if k not in static}
 
 
+def _folder(trace) -> str:
+    """The name of the folder a trace was read from ("" for one made in memory)."""
+    return Path(trace.path).parent.name if trace.path else ""
+
+
 def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dict]:
     """Rows of (grid point, trace) metrics with the constraint checks.
 
@@ -189,7 +194,7 @@ def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dic
     for (point, trace, a_max), m in zip(meta, metrics):
         if m["products_detected"] != len(trace):
             raise SystemExit(f"internal error: {trace.name} replayed {m['products_detected']}")
-        row = dict(point, name=trace.name, **m)
+        row = dict(point, name=trace.name, folder=_folder(trace), **m)
         row.update(tables.constraint_checks(row, a_max))
         rows.append(row)
     return rows
@@ -216,6 +221,25 @@ def point_summaries(rows: list[dict], points: list[dict]) -> list[dict]:
             )
         )
     return out
+
+
+def box_phases(sets: list[tuple[str, list[float]]]) -> bool:
+    """Whether a grid is one machine over box phases: several warm-ups, else one value each."""
+    warmups = [v for n, v in sets if n == "warmup_s"]
+    others_fixed = all(len(v) == 1 for n, v in sets if n != "warmup_s")
+    return bool(warmups) and len(warmups[0]) > 1 and others_fixed
+
+
+def by_folder(rows: list[dict], names: list[str], points: list[dict], phases: bool):
+    """Column names and summary points for one line per (folder, grid point).
+
+    For a box-phase sweep (``phases``) a folder's warm-ups are added up into one
+    line per folder.
+    """
+    folders = list(dict.fromkeys(r["folder"] for r in rows))
+    if phases:
+        return ["folder"], [{"folder": f} for f in folders]
+    return ["folder", *names], [{"folder": f, **p} for f in folders for p in points]
 
 
 SUMMARY_COLUMNS = (
@@ -253,7 +277,8 @@ def format_sweep(
     several warm-ups) adds a last line.
     """
     head = [*names, *[label for _, label in SUMMARY_COLUMNS]]
-    lines = [[*[f"{s[k]:g}" for k in names], *_cells(s)] for s in summaries]
+    key = lambda v: v if isinstance(v, str) else f"{v:g}"  # noqa: E731
+    lines = [[*[key(s[k]) for k in names], *_cells(s)] for s in summaries]
     if total is not None:
         lines.append(["all", *[""] * (len(names) - 1), *_cells(total)])
     return "\n".join([title, *tables.aligned(head, lines)])
@@ -266,7 +291,7 @@ def sweep_plot(summaries: list[dict], name: str, title: str, path: Path) -> Path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = [s[name] for s in summaries]
+    x = [s[name] for s in summaries]  # folder names (--by-folder) plot as categories
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(x, [s["products_lost"] for s in summaries], "o-", label="lost products")
     ax.plot(x, [s["lost_partial_boxes"] for s in summaries], "s--", label="partly filled boxes")
@@ -302,6 +327,12 @@ def parser() -> argparse.ArgumentParser:
         "--set warmup_s=...)",
     )
     p.add_argument("--chunk", type=int, default=16, help="lines per compiled call (default 16)")
+    p.add_argument(
+        "--by-folder",
+        action="store_true",
+        help="one line per folder of the traces (and grid point; a box-phase sweep adds "
+        "each folder's phases up)",
+    )
     p.add_argument("--json", metavar="OUT", help="write {rows, points} as JSON")
     p.add_argument("--plot", metavar="PNG", help="lost products and boxes against the first --set")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -320,19 +351,26 @@ def main(argv=None) -> int:
             raise ValueError("give the warm-up by --warmup or by --set warmup_s, not both")
         if args.warmup is None:
             args.warmup = EnvConfig.warmup_s
+        if args.by_folder and args.plot and not box_phases(sets):
+            raise ValueError(
+                "--plot with --by-folder draws a box-phase sweep only (--set warmup_s=...)"
+            )
         spec = ec.parse(args.controller)
         rows = sweep(spec, load_traces(args.trace), points, args)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     names = [n for n, _ in sets]
-    summaries = point_summaries(rows, points)
     warm = "swept" if swept_warmup else f"{args.warmup:g} s"
     title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={warm}"
     title += f"  ({len(rows)} lines)"
-    # One machine over box phases: add them up (the empty point matches every row).
-    phases = names == ["warmup_s"] and len(points) > 1
+    # One machine over box phases (several warm-ups, every other --set one value):
+    # add them up (the empty point matches every row).
+    phases = box_phases(sets)
     total = point_summaries(rows, [{}])[0] if phases else None
+    if args.by_folder:
+        names, points = by_folder(rows, names, points, phases)
+    summaries = point_summaries(rows, points)
     print(format_sweep(summaries, names, title, total))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -168,3 +168,42 @@ def test_cli_refuses_bad_options(tmp_path, capsys, argv, needle):
     paths = [str(tmp_path / f"{t.name}.csv") for t in _traces(tmp_path)]
     assert es.main([*argv, "--trace", *paths, "--no-progress"]) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_by_folder_gives_each_folder_its_line_and_they_add_up(tmp_path, capsys):
+    for t in _traces(tmp_path):  # one trace per folder
+        (tmp_path / t.name).mkdir()
+        (tmp_path / f"{t.name}.csv").rename(tmp_path / t.name / f"{t.name}.csv")
+    paths = [str(tmp_path / n / f"{n}.csv") for n in ("steady", "stop")]
+    out = tmp_path / "folders.json"
+    argv = ["--controller", "constant", "--trace", *paths, "--by-folder", "--no-progress"]
+    assert es.main([*argv, "--set", "delta_s=8,0", "--plot", str(tmp_path / "p.png")]) == 2
+    assert "box-phase sweep only" in capsys.readouterr().err
+    assert es.main([*argv, "--set", "warmup_s=60,63", "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    doc = json.loads(out.read_text())
+    assert [p["folder"] for p in doc["points"]] == ["steady", "stop"]
+    assert [ln.split()[0] for ln in lines[1:]] == ["folder", "steady", "stop", "all"]
+    for point in doc["points"]:
+        mine = [r for r in doc["rows"] if r["folder"] == point["folder"]]
+        assert point["traces"] == 2 and point["products_lost"] == sum(
+            r["products_lost"] for r in mine
+        )
+    assert sum(p["lost_partial_boxes"] for p in doc["points"]) == doc["total"]["lost_partial_boxes"]
+    # Without box phases, a line per folder and grid point.
+    assert es.main([*argv, "--set", "delta_s=8,0"]) == 0
+    body = capsys.readouterr().out.strip().splitlines()[2:]
+    assert [ln.split()[:2] for ln in body] == [
+        ["steady", "8"],
+        ["steady", "0"],
+        ["stop", "8"],
+        ["stop", "0"],
+    ]
+
+
+def test_box_phases_is_several_warmups_and_nothing_else_swept():
+    assert es.box_phases([("warmup_s", [60.0, 61.0])])
+    assert es.box_phases([("warmup_s", [60.0, 61.0]), ("delta_s", [0.0])])
+    assert not es.box_phases([("warmup_s", [60.0]), ("delta_s", [0.0])])
+    assert not es.box_phases([("warmup_s", [60.0, 61.0]), ("delta_s", [0.0, 8.0])])
+    assert not es.box_phases([("delta_s", [0.0, 8.0])])
