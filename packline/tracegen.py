@@ -196,8 +196,9 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    if args.seeds < 1:
-        print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
+    if args.seeds < 1 or not args.stop_s:
+        got = f"got {args.seeds} and {args.stop_s}"
+        print(f"error: --seeds must be >= 1 and --stop-s name a length, {got}", file=sys.stderr)
         return 2
     out = Path(args.out)
     try:

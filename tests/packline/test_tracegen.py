@@ -106,4 +106,6 @@ def test_cli_writes_one_folder_per_stoppage_length(tmp_path, capsys):
     assert tg.main([*argv, "--stop-at", "299"]) == 2
     assert "must lie inside the trace" in capsys.readouterr().err
     assert tg.main(["--out", str(out), "--seeds", "0"]) == 2
-    assert "--seeds" in capsys.readouterr().err
+    assert "--seeds must be >= 1" in capsys.readouterr().err
+    assert tg.main(["--out", str(out), "--stop-s", ","]) == 2
+    assert "--stop-s name a length" in capsys.readouterr().err
