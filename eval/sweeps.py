@@ -2,8 +2,8 @@
 
 Usage:
     python -m eval.sweeps --controller CONTROLLER --set NAME=V1,V2,... [--set ...]
-        [--trace FILE ...] [--dt S] [--seed N] [--warmup S] [--chunk LINES] [--json OUT]
-        [--plot PNG] [--no-progress]
+        [--trace FILE ...] [--dt S] [--seed N] [--warmup S] [--chunk LINES] [--by-folder]
+        [--json OUT] [--plot PNG] [--no-progress]
 
 Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
 ``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`) or the
@@ -13,7 +13,9 @@ line: the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped
 replay, so the whole sweep compiles once per warm-up (a static setting: it sets
 the length of the warm-up loop). A line's metrics equal those of
 ``python -m eval.run`` with the same options and seed. Without ``--trace`` the
-seven validation traces shipped with the package are run.
+seven validation traces shipped with the package are run. ``--by-folder`` sums
+each folder of ``--trace`` files apart (a hand-built study keeps one case per
+folder, see :mod:`packline.tracegen`).
 """
 
 from __future__ import annotations
