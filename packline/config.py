@@ -21,6 +21,7 @@ from flax import struct
 N_ROBOTS = 4
 N_LANES = 2
 N_FEATURES = 10  # 7 features + 3 presence flags
+PRODUCT_HEADWAY_S = 0.34  # the reference machine's minimum gap of one lane (170 mm at v_P)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,7 +212,7 @@ def default_scenario(cfg: EnvConfig) -> ScenarioParams:
 
 _FLOAT_FIELDS = dict(
     v_product=0.5,
-    product_headway_s=0.34,
+    product_headway_s=PRODUCT_HEADWAY_S,
     pick_half=0.40,
     place_half=0.60,
     plan_x=2.1,

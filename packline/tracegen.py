@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from packline import traces as tr
+from packline.config import PRODUCT_HEADWAY_S
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +58,7 @@ class TraceSpec:
     rate_per_min: float = 127.5
     cv: float = 0.24
     duration_s: float = 420.0
-    headway_s: float = 0.34
+    headway_s: float = PRODUCT_HEADWAY_S
     stop_lane: int = 0
     stop_at_s: float = 240.0
     stop_s: float = 0.0
