@@ -88,7 +88,7 @@ class TraceSpec:
         if not (self.catchup == 0 or self.catchup > 1):
             raise ValueError(f"catchup must be 0 (at the headway) or > 1, got {self.catchup}")
         inside = 0 <= self.stop_at_s <= self.duration_s - self.stop_s
-        if self.stop_s < 0 or (self.stop_s > 0 and not inside):
+        if not self.stop_s >= 0 or (self.stop_s > 0 and not inside):  # NaN is refused too
             raise ValueError(
                 f"the stoppage [{self.stop_at_s}, {self.stop_at_s + self.stop_s}) s must lie "
                 f"inside the trace [0, {self.duration_s}) s"

@@ -80,6 +80,7 @@ def test_same_seed_same_trace_and_the_csv_round_trips(tmp_path):
         ("stop_lane", 2, "stop_lane"),
         ("stop_at_s", 415.0, "must lie inside the trace"),
         ("stop_s", -1.0, "must lie inside"),
+        ("stop_s", float("nan"), "must lie inside"),
         ("duration_s", 0.0, "duration_s"),
         ("headway_s", 0.0, "headway_s"),
         ("catchup", 0.9, "catchup must be 0"),
