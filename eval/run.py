@@ -1,12 +1,13 @@
 """Replay recorded traces with a controller and print the paper's Table I.
 
 Usage:
-    python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | rl[:PATH]
-                                     | oracle[:LEAD[:FACTOR]]}
-        [--trace FILE ...] [--gamma S] [--delta S] [--dt S] [--seed N] [--warmup S]
-        [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
+    python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | counterff
+                                     | rl[:PATH] | oracle[:LEAD[:FACTOR]]}
+        [--trace FILE ... | --suite {validation,stoppages}] [--gamma S] [--delta S] [--dt S]
+        [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
 
-Without ``--trace`` the seven validation traces shipped with the package are run.
+Without ``--trace`` the seven validation traces shipped with the package are run
+(``--suite stoppages``: the seven stress traces with one-lane stoppages).
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         default="baseline",
-        help="baseline | constant[:SPEED_M_PER_S] | feedforward[:WINDOW_S] | rl[:PATH] | "
-        "oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
+        help="baseline | constant[:SPEED_M_PER_S] | feedforward[:WINDOW_S] | counterff | "
+        "rl[:PATH] | oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
         "FACTOR scales its speed) (default baseline)",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
+    add_suite_arg(p)
     p.add_argument("--gamma", type=float, default=None, help="control delay [s] (default 1)")
     p.add_argument(
         "--delta",
@@ -61,14 +63,27 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_traces(paths):
-    """Traces from files (or the packaged validation set); exit 2 on a bad file."""
+def load_traces(paths, suite: str = "validation"):
+    """Traces from files (or a packaged set, the validation one by default); exit 2 on a
+    bad file."""
     try:
         if paths:
             return [tr.load_trace(p) for p in paths]
-        return tr.load_validation_traces()
+        return tr.load_suite(suite)
     except tr.TraceError as err:
         raise SystemExit(f"error: {err}") from None
+
+
+def add_suite_arg(p: argparse.ArgumentParser) -> None:
+    """``--suite``: which packaged trace set runs when no ``--trace`` is given."""
+    p.add_argument(
+        "--suite",
+        choices=sorted(tr.SUITES),
+        default="validation",
+        help="packaged traces to run without --trace: "
+        + "; ".join(f"{k}: {v}" for k, v in tr.SUITES.items())
+        + " (default validation)",
+    )
 
 
 def _overrides(args, spec: ec.ControllerSpec) -> dict:
@@ -99,7 +114,7 @@ def replay_setup(traces, overrides: dict, dt: float, warmup_s: float):
 def evaluate(args) -> tuple[list[dict], dict, list]:
     """Run every trace; return rows, summary and the logs."""
     spec = ec.parse(args.controller)
-    traces = load_traces(args.trace)
+    traces = load_traces(args.trace, args.suite)
     cfg, over, capacity = replay_setup(traces, _overrides(args, spec), args.dt, args.warmup)
     log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
     runner = make_runner(spec.make, log_len)

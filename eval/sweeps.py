@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from eval import controllers as ec
 from eval import runs, tables
-from eval.run import load_traces, replay_setup
+from eval.run import add_suite_arg, load_traces, replay_setup
 from packline import env
 from packline import metrics as mt
 from packline import scenarios as sc
@@ -319,6 +319,7 @@ def parser() -> argparse.ArgumentParser:
         help="a machine parameter and its values (repeat for a grid), e.g. delta_s=0,2,4,8",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
+    add_suite_arg(p)
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
     p.add_argument(
@@ -358,7 +359,7 @@ def main(argv=None) -> int:
                 "--plot with --by-folder draws a box-phase sweep only (--set warmup_s=...)"
             )
         spec = ec.parse(args.controller)
-        rows = sweep(spec, load_traces(args.trace), points, args)
+        rows = sweep(spec, load_traces(args.trace, args.suite), points, args)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

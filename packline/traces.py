@@ -11,7 +11,9 @@ Every malformed file is refused with a :class:`TraceError` whose message names
 the file and, where it applies, the 1-based line number in the file (the
 header is line 1) and the column.
 
-The seven validation traces ship as package data in ``packline/data/validation``.
+Two sets of seven traces ship as package data: ``packline/data/validation`` (the
+judged set, ``scenario_<n>.csv``) and ``packline/data/stoppages`` (the stress set
+with one-lane stoppages, ``stoppage_<n>.csv``, reported and not judged).
 """
 
 from __future__ import annotations
@@ -33,7 +35,12 @@ LANE_COLUMN = "lane"
 LANES = ("0", "1")
 
 _DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_SCENARIO = re.compile(r"scenario_(\d+)")
+_SCENARIO = re.compile(r"[a-z]+_(\d+)")
+# Packaged trace sets: folder under packline/data -> what it is.
+SUITES = {
+    "validation": "the judged validation traces (no stoppage)",
+    "stoppages": "the stress set with one-lane stoppages of 5-8 s (reported, not judged)",
+}
 
 
 class TraceError(ValueError):
@@ -243,6 +250,39 @@ def load_trace(path: str | os.PathLike) -> Trace:
     return Trace(name=name, path=os.fspath(path), times_s=np.array(times), lanes=np.array(lanes))
 
 
+def suite_trace_paths(suite: str = "validation") -> list[pathlib.Path]:
+    """Lists a packaged trace set, sorted by trace number.
+
+    Args:
+        suite: a key of :data:`SUITES` (``validation`` or ``stoppages``).
+
+    Returns:
+        Paths of ``packline/data/<suite>/<name>_<n>.csv``, by ascending ``n``.
+
+    Raises:
+        ValueError: for an unknown suite.
+        FileNotFoundError: If the package data is missing or not on a file system.
+    """
+    if suite not in SUITES:
+        raise ValueError(f"unknown trace set {suite!r}: use one of {', '.join(SUITES)}")
+    folder = importlib.resources.files("packline") / "data" / suite
+    found = []
+    for entry in folder.iterdir() if folder.is_dir() else ():
+        match = _SCENARIO.fullmatch(pathlib.PurePath(entry.name).stem)
+        if match and entry.name.endswith(".csv"):
+            if not isinstance(entry, pathlib.Path):
+                raise FileNotFoundError(f"{suite} trace {entry} is not on a file system")
+            found.append((int(match.group(1)), entry))
+    if not found:
+        raise FileNotFoundError(f"no {suite} traces in package data folder {folder}")
+    return [entry for _, entry in sorted(found)]
+
+
+def load_suite(suite: str = "validation") -> list[Trace]:
+    """Loads a packaged trace set (see :func:`suite_trace_paths`)."""
+    return [load_trace(path) for path in suite_trace_paths(suite)]
+
+
 def validation_trace_paths() -> list[pathlib.Path]:
     """Lists the packaged validation traces, sorted by scenario number.
 
@@ -252,17 +292,7 @@ def validation_trace_paths() -> list[pathlib.Path]:
     Raises:
         FileNotFoundError: If the package data is missing or not on a file system.
     """
-    folder = importlib.resources.files("packline") / "data" / "validation"
-    found = []
-    for entry in folder.iterdir() if folder.is_dir() else ():
-        match = _SCENARIO.fullmatch(pathlib.PurePath(entry.name).stem)
-        if match and entry.name.endswith(".csv"):
-            if not isinstance(entry, pathlib.Path):
-                raise FileNotFoundError(f"validation trace {entry} is not on a file system")
-            found.append((int(match.group(1)), entry))
-    if not found:
-        raise FileNotFoundError(f"no validation traces in package data folder {folder}")
-    return [entry for _, entry in sorted(found)]
+    return suite_trace_paths("validation")
 
 
 def load_validation_traces() -> list[Trace]:
@@ -271,4 +301,4 @@ def load_validation_traces() -> list[Trace]:
     Returns:
         One :class:`Trace` per file of :func:`validation_trace_paths`.
     """
-    return [load_trace(path) for path in validation_trace_paths()]
+    return load_suite("validation")
