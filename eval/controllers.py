@@ -1,6 +1,7 @@
 """Controller specifications of the command line.
 
-``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``, ``rl[:PATH]``, and the clairvoyant
+``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``, ``counterff``, ``rl[:PATH]``, and the
+clairvoyant
 reference ``oracle[:LEAD_S[:FACTOR]]`` (reads the trace ahead; see
 :func:`packline.controllers.oracle`).
 """
@@ -26,7 +27,8 @@ class ControllerSpec:
 
     Attributes:
         name: label in tables (``baseline``, ``constant:0.142``, ``rl:PATH``).
-        kind: ``baseline``, ``constant``, ``feedforward``, ``rl`` or ``oracle``.
+        kind: ``baseline``, ``constant``, ``feedforward``, ``counterff``, ``rl`` or
+            ``oracle``.
         make: builds ``act(state, params) -> action`` for given env params.
         delta_s: default planned delay (the baseline is part of the machine: 0).
         env_overrides: env options the controller needs (a policy's training setup).
@@ -49,7 +51,9 @@ def parse(spec: str) -> ControllerSpec:
     ``rl[:PATH]``, or ``oracle[:LEAD_S[:FACTOR]]``.
 
     ``feedforward`` is the baseline's feed-forward without its slow-down, run with
-    the planned delay: what the agent's inflow feature alone gives.
+    the planned delay: the vision's inflow (the paper's feature) alone.
+    ``counterff`` is the same feed-forward of the infeed counter's count (the
+    spec's inflow feature), run with the planned delay.
     ``feedforward:WINDOW_S`` counts only the newest WINDOW_S seconds of the line's
     detections (whole control steps, at most the 10-s inflow window).
 
@@ -64,13 +68,17 @@ def parse(spec: str) -> ControllerSpec:
         return _constant(arg)
     if kind == "feedforward":
         return _feed_forward(arg)
+    if kind == "counterff" and not arg:
+        return ControllerSpec(
+            "counterff", "counterff", lambda p: pc.counter_feed_forward(), 8.0, {}
+        )
     if kind == "rl":
         return _rl(Path(arg) if arg else shipped_policy_path())
     if kind == "oracle":
         return _oracle(arg)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
-        "feedforward[:WINDOW_S], "
+        "feedforward[:WINDOW_S], counterff, "
         "rl[:PATH] or oracle[:LEAD_S[:FACTOR]]"
     )
 

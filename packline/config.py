@@ -16,11 +16,13 @@ import dataclasses
 import math
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 N_ROBOTS = 4
 N_LANES = 2
 N_FEATURES = 10  # 7 features + 3 presence flags
+INFLOW_SOURCES = ("counter", "vision")
 PRODUCT_HEADWAY_S = 0.34  # the reference machine's minimum gap of one lane (170 mm at v_P)
 
 
@@ -41,7 +43,12 @@ class EnvConfig:
         replan_candidates: candidate instants tried by one re-plan (spread over hold).
         inflow_window_s: window of the inflow measurement, whole control steps.
         trace_capacity: padded length of a replayed trace per lane.
-        scenario_events: randomised dips and stoppages per lane per episode.
+        scenario_events: randomised dips, gaps and stoppages per lane per episode
+            (slots of each kind).
+        infeed_capacity: products one lane's infeed (counter to vision) can hold.
+        inflow_source: what the agent's inflow features count: ``"counter"`` (the
+            infeed counter, ``counter_lead_s`` ahead of the vision; the spec) or
+            ``"vision"`` (the detections, the paper's literal features; an ablation).
     """
 
     dt: float = 0.05
@@ -57,8 +64,14 @@ class EnvConfig:
     inflow_window_s: float = 10.0
     trace_capacity: int = 1
     scenario_events: int = 8
+    infeed_capacity: int = 32
+    inflow_source: str = "counter"
 
     def __post_init__(self):
+        if self.inflow_source not in INFLOW_SOURCES:
+            raise ValueError(
+                f"inflow_source must be one of {INFLOW_SOURCES}, got {self.inflow_source!r}"
+            )
         if self.dt <= 0 or self.control_s <= 0:
             raise ValueError(f"dt and control_s must be positive, got {self.dt}, {self.control_s}")
         for name in ("control_s", "warmup_s", "inflow_window_s"):
@@ -101,8 +114,11 @@ class ScenarioParams:
         cv_lo, cv_hi: float32 [] interarrival spread range (shifted exponential mix).
         drift_amp, osc_amp, step_amp: float32 [] maximum relative amplitudes.
         dip_depth: float32 [] maximum relative dip depth.
-        stop_max_s: float32 [] longest one-lane stoppage, s.
-        event_prob: float32 [] probability that each event slot is active.
+        gap_min_s, gap_max_s: float32 [] length range of a short one-lane gap, s
+            (no catch-up; 0 ``gap_max_s``: none).
+        stop_max_s: float32 [] longest one-lane stoppage, s (followed by a catch-up).
+        event_prob: float32 [] probability that each dip and each gap slot is active.
+        stop_prob: float32 [] probability that each stoppage slot is active (0: off).
         steady: bool [] steady inflow only (interarrival jitter ``cv_lo``), no events.
     """
 
@@ -118,8 +134,11 @@ class ScenarioParams:
     osc_amp: jnp.ndarray
     step_amp: jnp.ndarray
     dip_depth: jnp.ndarray
+    gap_min_s: jnp.ndarray
+    gap_max_s: jnp.ndarray
     stop_max_s: jnp.ndarray
     event_prob: jnp.ndarray
+    stop_prob: jnp.ndarray
     steady: jnp.ndarray
 
 
@@ -134,6 +153,7 @@ class EnvParams:
     scenario: ScenarioParams = None
     v_product: jnp.ndarray = None  # product belt speed, m/s
     product_headway_s: jnp.ndarray = None  # min time between products of one lane
+    counter_lead_s: jnp.ndarray = None  # infeed counter -> vision, s (4.0 m at v_P)
     robot_x: jnp.ndarray = None  # float32 [4] robot centres
     robot_pattern: jnp.ndarray = None  # int32 [4] box parity served (0: even boxes)
     robot_layer: jnp.ndarray = None  # int32 [4] 0 bottom, 1 top
@@ -184,7 +204,7 @@ def matched_speed(products_per_s, params: EnvParams):
 # ScenarioParams fields that make_params accepts as overrides (the randomisation).
 SCENARIO_RANGES = (
     "rate_lo", "rate_hi", "cv_lo", "cv_hi", "drift_amp", "osc_amp", "step_amp",
-    "dip_depth", "stop_max_s", "event_prob",
+    "dip_depth", "gap_min_s", "gap_max_s", "stop_max_s", "event_prob", "stop_prob",
 )  # fmt: skip
 
 
@@ -198,14 +218,17 @@ def default_scenario(cfg: EnvConfig) -> ScenarioParams:
         warm_rate=jnp.full((2,), 127.5 / 60.0, f),
         rate_lo=f(120.0),
         rate_hi=f(135.0),
-        cv_lo=f(0.15),
-        cv_hi=f(0.35),
+        cv_lo=f(0.7),  # interarrival CV 0.19-0.28 at 127.5/min: the traces' 0.23-0.26
+        cv_hi=f(1.0),
         drift_amp=f(0.04),
         osc_amp=f(0.07),
         step_amp=f(0.06),
         dip_depth=f(0.35),
+        gap_min_s=f(1.0),
+        gap_max_s=f(2.0),
         stop_max_s=f(8.0),
         event_prob=f(0.5),
+        stop_prob=f(0.0),
         steady=jnp.bool_(False),
     )
 
@@ -213,6 +236,7 @@ def default_scenario(cfg: EnvConfig) -> ScenarioParams:
 _FLOAT_FIELDS = dict(
     v_product=0.5,
     product_headway_s=PRODUCT_HEADWAY_S,
+    counter_lead_s=8.0,
     pick_half=0.40,
     place_half=0.60,
     plan_x=2.1,
@@ -298,8 +322,11 @@ def validate(params: EnvParams) -> None:
         raise ValueError(f"gamma + delta = {d} steps exceeds max_delay_steps={cfg.max_delay_steps}")
     if float(params.v_max) * cfg.dt >= float(params.box_pitch):
         raise ValueError("v_max * dt must be below the box pitch (one box per tick at most)")
-    if not 0.0 <= float(params.scenario.event_prob) <= 1.0:
-        raise ValueError(f"event_prob {float(params.scenario.event_prob)} is not in [0, 1]")
+    for name in ("event_prob", "stop_prob"):
+        prob = float(getattr(params.scenario, name))
+        if not 0.0 <= prob <= 1.0:
+            raise ValueError(f"{name} {prob} is not in [0, 1]")
+    _validate_infeed(params)
     if float(params.product_headway_s) <= cfg.dt:
         raise ValueError("the product headway must exceed one tick (one product per lane a tick)")
     span = (float(params.box_checkout_x) - float(params.box_infeed_x)) / float(params.box_pitch)
@@ -307,3 +334,31 @@ def validate(params: EnvParams) -> None:
         raise ValueError(f"box_capacity={cfg.box_capacity} too small for {span:.1f} box pitches")
     if not float(params.v_min) <= float(params.v_max):
         raise ValueError("v_min must not exceed v_max")
+
+
+def _validate_infeed(params: EnvParams) -> None:
+    """The counter's lead is whole ticks, and the infeed holds what can be on it."""
+    cfg = params.cfg
+    lead = float(params.counter_lead_s) / cfg.dt
+    if abs(lead - round(lead)) > 1e-6 or lead < 0:
+        raise ValueError(
+            f"counter_lead_s={float(params.counter_lead_s)} must be a non-negative whole "
+            f"number of ticks ({cfg.dt} s)"
+        )
+    lead = round(lead)
+    headway = max(math.floor(float(params.product_headway_s) / cfg.dt), 1)
+    worst = lead // headway + 1  # generated products are at least a headway apart
+    sc = params.scenario
+    if bool(sc.use_trace):
+        ticks = np.asarray(sc.trace_ticks)
+        for lane in (0, 1):
+            t = ticks[lane, : int(sc.trace_len[lane])]
+            if t.size:
+                ahead = np.searchsorted(t, t + lead, "right") - np.arange(t.size)
+                worst = max(worst, int(ahead.max()))
+    if worst > cfg.infeed_capacity:
+        raise ValueError(
+            f"up to {worst} products of one lane can be on the infeed "
+            f"(counter_lead_s={float(params.counter_lead_s):g}); raise infeed_capacity "
+            f"(now {cfg.infeed_capacity})"
+        )

@@ -1,4 +1,4 @@
-"""Controllers industry compares against: constant speed, feed-forward, the baseline.
+"""Controllers industry compares against: constant speed, feed-forwards, the baseline.
 
 All are pure functions ``(state, params) -> action`` in [-1, 1], usable inside jit.
 The rule-based baseline is part of the machine's own control system: run it with
@@ -36,21 +36,26 @@ def constant(speed):
     return act
 
 
-def feed_forward_speed(state: EnvState, params: EnvParams, window_steps: int | None = None):
+def feed_forward_speed(
+    state: EnvState, params: EnvParams, window_steps: int | None = None, counter: bool = False
+):
     """Boxes needed per second for the inflow of the last window, times the pitch.
 
     Args:
         state: the line at control step k.
         params: machine parameters.
-        window_steps: static int, how many of the newest per-step detection buckets
-            to count (1 .. ``params.cfg.inflow_steps``); None counts them all (the
-            inflow window, 10 s by default).
+        window_steps: static int, how many of the newest per-step buckets to count
+            (1 .. ``params.cfg.inflow_steps``); None counts them all (the inflow
+            window, 10 s by default).
+        counter: static; count the infeed counter's passes instead of the vision's
+            detections (the baseline and ``feed_forward`` read the vision).
 
     Returns:
         float32 [] speed, m/s, not held to the belt's range.
     """
     w = params.cfg.inflow_steps if window_steps is None else window_steps
-    rate = jnp.sum(state.buckets[-w:]) / (w * params.cfg.control_s)
+    buckets = state.counts if counter else state.buckets
+    rate = jnp.sum(buckets[-w:]) / (w * params.cfg.control_s)
     return matched_speed(rate, params)
 
 
@@ -84,6 +89,23 @@ def feed_forward(window_s: float | None = None):
     def act(state: EnvState, params: EnvParams):
         w = None if window_s is None else window_steps_of(window_s, params)
         return clipped_action_of_speed(feed_forward_speed(state, params, w), params)
+
+    return act
+
+
+def counter_feed_forward():
+    """The feed-forward of the counted inflow (``counterff``): a causal controller.
+
+    The matched speed for what the infeed counter counted over the inflow window
+    (10 s): with the default delays and the counter 8 s ahead of the vision, the
+    products the vision detects in [k - 2, k + 8), exactly the window that
+    ``oracle(lead_s=6)`` reads from a trace, so on a trace the two command the same
+    from k = 2 s on. It needs no trace: the engineered predictor a policy reading
+    the counter must beat.
+    """
+
+    def act(state: EnvState, params: EnvParams):
+        return clipped_action_of_speed(feed_forward_speed(state, params, counter=True), params)
 
     return act
 

@@ -43,6 +43,7 @@ class EnvState:
     boxes: bx.Boxes
     inflow: sc.InflowState
     buckets: jnp.ndarray  # int32 [W, 2] detections per lane in each of the last W steps
+    counts: jnp.ndarray  # int32 [W, 2] infeed-counter passes per lane, the last W steps
     history: jnp.ndarray  # float32 [H, 10] observation frames, oldest first
     counters: mt.Counters
 
@@ -126,13 +127,13 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
 
 def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     """One simulation tick (``i`` ticks after the control instant)."""
-    pool, rb, boxes, inflow, c, arrived = carry
+    pool, rb, boxes, inflow, c, arrived, passed = carry
     tick = step_tick + i
     travel = table[i]
     warm = jnp.arange(2) == (tick < 0).astype(jnp.int32)
     boxes, out, box_over = bx.checkout_and_infeed(boxes, travel, tick, params)
     entered = (boxes.next_index > carry[2].next_index).astype(jnp.int32)
-    inflow, arrive = sc.arrivals(inflow, tick, params)
+    inflow, counted, arrive = sc.arrivals(inflow, tick, tk.lead, params)
     n_new = jnp.sum(arrive).astype(jnp.int32)
     rb, boxes, packed, invalid, committed = rbt.places(rb, boxes, travel, tick, params, tk)
     rb, boxes, replanned, rejected = rbt.replan(rb, boxes, table, i, tick, params, tk)
@@ -147,6 +148,7 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     pool, lost = pr.checkout(pool, tick, tk)
     pool, rb, boxes = plan(pool, rb, boxes, table, i, tick, inflow.seed, params, tk)
     c = c.replace(
+        counted=c.counted + mt.by_tag(counted, jnp.full((2,), tick + tk.lead < 0)),
         detected=c.detected + warm * n_new,
         packed=c.packed + packed,
         lost_unpicked=c.lost_unpicked + lost,
@@ -159,7 +161,8 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
         boxes_out=c.boxes_out + out,
         box_overflow=c.box_overflow + box_over.astype(jnp.int32),
     )
-    return (pool, rb, boxes, inflow, c, arrived + arrive.astype(jnp.int32)), None
+    arrived = arrived + arrive.astype(jnp.int32)
+    return (pool, rb, boxes, inflow, c, arrived, passed + counted.astype(jnp.int32)), None
 
 
 def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState:
@@ -172,14 +175,20 @@ def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState
         state.inflow,
         state.counters,
         jnp.zeros((2,), jnp.int32),
+        jnp.zeros((2,), jnp.int32),
     )
     carry, _ = jax.lax.scan(
         lambda cr, i: _tick(cr, i, table, step_tick, params, tk), carry, jnp.arange(n)
     )
-    pool, rb, boxes, inflow, c, arrived = carry
-    buckets = jnp.concatenate([state.buckets[1:], arrived[None]], axis=0)
+    pool, rb, boxes, inflow, c, arrived, passed = carry
     return state.replace(
-        products=pool, robots=rb, boxes=boxes, inflow=inflow, counters=c, buckets=buckets
+        products=pool,
+        robots=rb,
+        boxes=boxes,
+        inflow=inflow,
+        counters=c,
+        buckets=jnp.concatenate([state.buckets[1:], arrived[None]], axis=0),
+        counts=jnp.concatenate([state.counts[1:], passed[None]], axis=0),
     )
 
 
@@ -203,7 +212,7 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
         v=v_next,
         v_prev=state.v,
         counters=counters,
-        inflow=sc.update_rate(state.inflow, (k + 1) * cfg.ticks_per_step, params),
+        inflow=sc.update_rate(state.inflow, (k + 1) * cfg.ticks_per_step + tk.lead, params),
     )
     newest = k + tk.delay_steps
     speeds = jnp.array(
@@ -214,7 +223,7 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
     )
     fr = ob.frame(
         speeds,
-        jnp.sum(state.buckets, axis=0),
+        jnp.sum(inflow_buckets(state, params), axis=0),
         state.products,
         state.boxes,
         table,
@@ -223,6 +232,15 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
         params,
     )
     return state.replace(history=ob.push(state.history, fr)), table
+
+
+def inflow_buckets(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """What the agent's inflow features count, int32 [W, 2] per step and lane.
+
+    The infeed counter's passes (``cfg.inflow_source == "counter"``, the spec) or the
+    vision's detections (``"vision"``, the paper's literal features).
+    """
+    return state.counts if params.cfg.inflow_source == "counter" else state.buckets
 
 
 def warm_speed(inflow: sc.InflowState, params: EnvParams) -> jnp.ndarray:
@@ -241,7 +259,8 @@ def reset(key: jax.Array, params: EnvParams) -> EnvState:
     cfg = params.cfg
     tk = ticks(params)
     k_scen, k_state = jax.random.split(key)
-    inflow = sc.draw(k_scen, params)
+    first_tick = -cfg.warmup_steps * cfg.ticks_per_step
+    inflow, counted = sc.fill_infeed(sc.draw(k_scen, params), first_tick, tk.lead, params)
     v0 = warm_speed(inflow, params)
     state = EnvState(
         key=k_state,
@@ -255,8 +274,9 @@ def reset(key: jax.Array, params: EnvParams) -> EnvState:
         boxes=bx.init(cfg.box_capacity),
         inflow=inflow,
         buckets=jnp.zeros((cfg.inflow_steps, 2), jnp.int32),
+        counts=jnp.zeros((cfg.inflow_steps, 2), jnp.int32),
         history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
-        counters=mt.init(),
+        counters=mt.init().replace(counted=counted),
     )
     state, _ = jax.lax.scan(
         lambda s, _: (advance(s, v0, params, tk)[0], None), state, None, length=cfg.warmup_steps
@@ -321,3 +341,9 @@ def balance(state: EnvState):
     p = c.detected - c.packed - mt.lost(c) - products
     b = c.boxes_entered - jnp.sum(c.boxes_out, axis=0) - boxes
     return p, b
+
+
+def infeed_balance(state: EnvState) -> jnp.ndarray:
+    """The infeed's account (int32 [2], by tag): counted - detected - on the infeed."""
+    c = state.counters
+    return c.counted - c.detected - sc.on_infeed(state.inflow)

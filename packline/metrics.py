@@ -14,6 +14,7 @@ from flax import struct
 class Counters:
     """Cumulative counters (int32 unless noted)."""
 
+    counted: jnp.ndarray  # [2] passed the infeed counter (tag: detected at t < 0)
     detected: jnp.ndarray  # [2]
     packed: jnp.ndarray  # [2]
     lost_unpicked: jnp.ndarray  # [2] passed product checkout unassigned
@@ -37,6 +38,7 @@ def init() -> Counters:
     z2 = jnp.zeros((2,), jnp.int32)
     z = jnp.int32(0)
     return Counters(
+        counted=z2,
         detected=z2,
         packed=z2,
         lost_unpicked=z2,

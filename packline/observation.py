@@ -1,15 +1,19 @@
 """The agent's observation: seven features, three presence flags, and history.
 
 Features, each mapped to [-1, 1] by 2 (x - lo) / (hi - lo) - 1: current and previous
-box belt speed, inflow of lane 0 and lane 1 over the last 10 s (products/min),
-distance to box checkout of the closest empty box, distances to product checkout
-of the closest and second closest unassigned products. A missing item gives +1 and
-a 0 presence flag.
+box belt speed, inflow of lane 0 and lane 1 over the last 10 s (products/min) at the
+infeed counter (8 s upstream of the vision, so the count at k is the vision's
+detections in [k - 2, k + 8); ``EnvConfig.inflow_source = "vision"`` counts at
+detection instead, the paper's literal features), distance to box checkout of the
+closest empty box, distances to product checkout of the closest and second closest
+unassigned products. A missing item gives +1 and a 0 presence flag.
 
 Matched (the paper's observation matching): the line predicted for k + gamma +
 delta from the state at k alone, in closed form: products moved by v_P (gamma +
-delta), boxes by the committed travel, assignments and inflow as at k, no arrival
-after k. Plain: the line as it is at k.
+delta), boxes by the committed travel, assignments and inflow as at k, nothing
+passing the counter after k. Products on the infeed at k (counted, not yet
+detected) reach it only through the counts, never through the product distances:
+the pool holds detected products alone. Plain: the line as it is at k.
 """
 
 from __future__ import annotations
@@ -60,7 +64,8 @@ def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvPa
 
     Args:
         speeds: float32 [2, 2] (matched, plain) x (current, previous) speed.
-        inflow_counts: int32 [2] detections per lane over the inflow window.
+        inflow_counts: int32 [2] products per lane over the inflow window, at the
+            counter or the vision (``cfg.inflow_source``).
         pool, boxes: products and boxes at the control instant.
         table: committed travel table; ``offset`` its index for the instant.
         tick: int32 [] tick of the control instant.

@@ -1,10 +1,19 @@
 """Product inflow: exact replay of a recorded trace, or in-graph randomisation.
 
 Every episode of the randomised inflow draws, per lane, a base rate in 120-135
-products/min, a slow drift, an oscillation, sustained steps, dips and one-lane
-stoppages (up to 8 s) followed by a catch-up surge at the minimum headway. The
-rate is evaluated once per control step; interarrival gaps are drawn per arrival
-with counter-based hash noise (see :mod:`packline.rng`).
+products/min, a slow drift, an oscillation, sustained steps, dips and short
+one-lane gaps (up to 2 s, the products missing, no catch-up): the judged traces'
+kind. One-lane stoppages (up to 8 s) followed by a catch-up surge at the minimum
+headway are an option with their own rate (``stop_prob``, 0 by default). The rate
+is evaluated once per control step; interarrival gaps are drawn per arrival with
+counter-based hash noise (see :mod:`packline.rng`).
+
+The infeed: products pass the infeed counter ``counter_lead_s`` (8 s) before the
+vision detects them. The source (generator or trace) runs that far ahead of the
+vision, on the vision's clock: at tick ``t`` it emits the products detected at
+``t + lead``, which enter a per-lane FIFO (the infeed, fixed transit) and leave it
+at their detection tick. The infeed starts full (:func:`fill_infeed`) and keeps an
+exact account: counted = detected + on the infeed.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from flax import struct
 
 from packline import rng
 from packline.config import EnvConfig, EnvParams, default_scenario
+from packline.metrics import by_tag
 from packline.timing import to_ticks
 
 WARM_JITTER = 0.03  # relative interarrival jitter of the steady warm-up inflow
@@ -41,9 +51,13 @@ class InflowState:
     wave: jnp.ndarray  # float32 [2, 2, 3] (drift, oscillation) x (amp, period s, phase)
     steps: jnp.ndarray  # float32 [2, 2, 2] (two steps) x (time s, relative size)
     dips: jnp.ndarray  # float32 [2, E, 3] (centre s, width s, depth)
-    stop_start: jnp.ndarray  # int32 [2, E] stoppage start tick (huge: inactive)
-    stop_end: jnp.ndarray  # int32 [2, E] stoppage end tick
+    stop_start: jnp.ndarray  # int32 [2, 2E] gap / stoppage start tick (huge: inactive)
+    stop_end: jnp.ndarray  # int32 [2, 2E] gap / stoppage end tick
+    stop_catchup: jnp.ndarray  # bool [2, E] the slot is a stoppage (caught up), not a gap
     warm_rate: jnp.ndarray  # float32 [2] steady warm-up rate, products/s
+    infeed: jnp.ndarray  # int32 [2, Q] detection ticks of products on the infeed (ring)
+    infeed_in: jnp.ndarray  # int32 [2] products counted so far, warm-up included
+    infeed_out: jnp.ndarray  # int32 [2] products detected so far, warm-up included
 
 
 def _uniform(key, shape, lo, hi):
@@ -89,9 +103,7 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         -1,
     )
     k_stop = jax.random.split(ks[11], 3)
-    start = to_ticks(_uniform(k_stop[0], (2, e), 0, horizon), cfg.dt)
-    dur = to_ticks(_uniform(k_stop[1], (2, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0)), cfg.dt)
-    stop_on = on[:, 1] & (sp.stop_max_s > 0)
+    start, end, catchup = _interruptions(jax.random.fold_in(key, 11), on[:, 1], params)
     base = _uniform(k_stop[2], (2,), sp.rate_lo, sp.rate_hi) / 60.0
     spread = jax.random.uniform(ks[12], (2,), jnp.float32, sp.cv_lo, sp.cv_hi)
     state = InflowState(
@@ -107,14 +119,48 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         wave=wave,
         steps=steps,
         dips=dips,
-        stop_start=jnp.where(stop_on, start, _BIG_TICK),
-        stop_end=jnp.where(stop_on, start + dur, _BIG_TICK),
+        stop_start=start,
+        stop_end=end,
+        stop_catchup=catchup,
         warm_rate=base,
+        infeed=jnp.zeros((2, cfg.infeed_capacity), jnp.int32),
+        infeed_in=jnp.zeros((2,), jnp.int32),
+        infeed_out=jnp.zeros((2,), jnp.int32),
     )
     first_minute = jnp.arange(60, dtype=jnp.float32) + 0.5
     warm = jnp.mean(jax.vmap(lambda t: rate_at(state, t, params))(first_minute), axis=0)
     warm = jnp.where(sp.use_trace, sp.warm_rate, warm)
     return state.replace(warm_rate=warm, rate=rate_at(state, jnp.float32(0.0), params))
+
+
+def _interruptions(key, gap_on, params: EnvParams):
+    """Short gaps (no catch-up) and optional stoppages (caught up) of one episode.
+
+    Args:
+        key: PRNG key of the interruptions.
+        gap_on: bool [2, E] which gap slots are active (``event_prob``).
+        params: machine parameters (``gap_min_s``, ``gap_max_s``, ``stop_prob``,
+            ``stop_max_s`` of ``params.scenario``).
+
+    Returns:
+        (start, end, catchup): int32 [2, 2E] ticks (inactive: huge) and bool [2, 2E],
+        the gap slots first.
+    """
+    sp, cfg = params.scenario, params.cfg
+    e, horizon = cfg.scenario_events, params.episode_s
+    k = jax.random.split(key, 5)
+    gap_start = _uniform(k[0], (2, e), 0, horizon)
+    gap_len = _uniform(k[1], (2, e), sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s))
+    gap_on = gap_on & (sp.gap_max_s > 0)
+    stop_start = _uniform(k[2], (2, e), 0, horizon)
+    stop_len = _uniform(k[3], (2, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0))
+    stop_on = (jax.random.uniform(k[4], (2, e)) < sp.stop_prob) & (sp.stop_max_s > 0)
+    stop_on = stop_on & ~sp.steady
+    on = jnp.concatenate([gap_on, stop_on], axis=1)
+    start = to_ticks(jnp.concatenate([gap_start, stop_start], axis=1), cfg.dt)
+    end = start + to_ticks(jnp.concatenate([gap_len, stop_len], axis=1), cfg.dt)
+    catchup = jnp.concatenate([jnp.zeros((2, e), bool), jnp.ones((2, e), bool)], axis=1)
+    return jnp.where(on, start, _BIG_TICK), jnp.where(on, end, _BIG_TICK), catchup
 
 
 def rate_at(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
@@ -130,7 +176,7 @@ def rate_at(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
 
 def update_rate(state: InflowState, tick, params: EnvParams) -> InflowState:
     """Re-evaluate the randomised rate at a control instant."""
-    t_s = tick.astype(jnp.float32) * params.cfg.dt
+    t_s = jnp.asarray(tick).astype(jnp.float32) * params.cfg.dt
     return state.replace(rate=rate_at(state, t_s, params))
 
 
@@ -164,43 +210,141 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
     return whole.astype(jnp.int32), exact - whole, used
 
 
-def arrivals(state: InflowState, tick, params: EnvParams):
-    """Products detected in each lane at ``tick``.
+def _source(state: InflowState, g, params: EnvParams):
+    """Products the source emits at generator tick ``g`` (their detection tick).
 
-    Args:
-        state: inflow state.
-        tick: int32 [] current tick (negative in the warm-up).
-        params: machine parameters.
+    The steady warm-up for ``g < 0``; then the trace (exactly its ticks) or the
+    randomised scenario.
 
     Returns:
-        (state, arrive): the advanced state and bool [2] arrivals (lane 0, lane 1).
+        (state, emit): the advanced state and bool [2] (lane 0, lane 1).
     """
     sp = params.scenario
-    warm = tick < 0
-    stopped = jnp.any((tick >= state.stop_start) & (tick < state.stop_end), axis=-1)
-    stopped = stopped & ~warm & ~sp.use_trace
-    due = tick >= state.next_tick
+    warm = g < 0
+    inside = (g >= state.stop_start) & (g < state.stop_end)
+    stopped = jnp.any(inside, axis=-1) & ~warm & ~sp.use_trace
+    held = jnp.any(inside & state.stop_catchup, axis=-1) & stopped
+    due = g >= state.next_tick
     gen_arrive = due & ~stopped
     lane_idx = jnp.minimum(state.count, sp.trace_ticks.shape[1] - 1)
     head = jnp.take_along_axis(sp.trace_ticks, lane_idx[:, None], axis=1)[:, 0]
-    trace_arrive = (head <= tick) & (state.count < sp.trace_len)
-    arrive = jnp.where(warm | ~sp.use_trace, gen_arrive, trace_arrive)
-    gap, frac, used = _gap_ticks(state, tick, params)
-    next_tick = jnp.where(gen_arrive, tick + gap, state.next_tick)
+    trace_arrive = (head <= g) & (state.count < sp.trace_len)
+    emit = jnp.where(warm | ~sp.use_trace, gen_arrive, trace_arrive)
+    gap, frac, used = _gap_ticks(state, g, params)
+    next_tick = jnp.where(gen_arrive, g + gap, state.next_tick)
     frac = jnp.where(gen_arrive, frac, state.frac)
-    backlog = state.backlog + jnp.where(stopped, state.rate * params.cfg.dt, 0.0)
+    backlog = state.backlog + jnp.where(held, state.rate * params.cfg.dt, 0.0)
     backlog = jnp.where(gen_arrive, jnp.maximum(backlog - used, 0.0), backlog)
     new = state.replace(
         next_tick=next_tick,
         frac=frac,
         backlog=backlog,
-        count=state.count + (arrive & ~warm),
-        warm_count=state.warm_count + (arrive & warm),
+        count=state.count + (emit & ~warm),
+        warm_count=state.warm_count + (emit & warm),
     )
-    return new, arrive
+    return new, emit
+
+
+def _push(state: InflowState, put, det) -> InflowState:
+    """Products counted at the infeed counter enter its FIFO (one per lane at most)."""
+    cap = state.infeed.shape[1]
+    slot = jnp.where(put, jnp.mod(state.infeed_in, cap), cap)  # out of range: no write
+    infeed = state.infeed.at[jnp.arange(2), slot].set(det, mode="drop")
+    return state.replace(infeed=infeed, infeed_in=state.infeed_in + put)
+
+
+def _pop(state: InflowState, tick):
+    """Products that reach the vision at ``tick`` leave the infeed: bool [2]."""
+    cap = state.infeed.shape[1]
+    head = jnp.take_along_axis(state.infeed, jnp.mod(state.infeed_out, cap)[:, None], axis=1)
+    arrive = (state.infeed_in > state.infeed_out) & (head[:, 0] <= tick)
+    return state.replace(infeed_out=state.infeed_out + arrive), arrive
+
+
+def arrivals(state: InflowState, tick, lead, params: EnvParams):
+    """Products counted at the infeed counter and detected by the vision at ``tick``.
+
+    Args:
+        state: inflow state.
+        tick: int32 [] current tick (negative in the warm-up).
+        lead: int32 [] the counter's lead over the vision, ticks.
+        params: machine parameters.
+
+    Returns:
+        (state, counted, arrive): the advanced state, bool [2] products passing the
+        counter (detected at ``tick + lead``) and bool [2] products detected now.
+    """
+    g = tick + lead
+    state, counted = _source(state, g, params)
+    state = _push(state, counted, g)
+    state, arrive = _pop(state, tick)
+    return state, counted, arrive
+
+
+def fill_infeed(state: InflowState, first_tick, lead, params: EnvParams):
+    """Fill the infeed before the first tick: what the vision detects in the first ``lead``.
+
+    Args:
+        state: a freshly drawn inflow state.
+        first_tick: int32 [] the warm-up's first tick.
+        lead: int32 [] the counter's lead, ticks.
+        params: machine parameters.
+
+    Returns:
+        (state, counted): the state with the infeed full and its rate set for
+        ``first_tick + lead``, and int32 [2] (run, warm-up tag) products counted.
+    """
+
+    def body(i, carry):
+        st, n = carry
+        g = first_tick + i
+        st, put = _source(st, g, params)
+        n = n + by_tag(put, jnp.full((2,), g < 0))
+        return _push(st, put, g), n
+
+    state, n = jax.lax.fori_loop(0, lead, body, (state, jnp.zeros((2,), jnp.int32)))
+    return update_rate(state, first_tick + lead, params), n
+
+
+def on_infeed(state: InflowState) -> jnp.ndarray:
+    """Products on the infeed by tag, int32 [2] (0: detected at t >= 0, 1: warm-up)."""
+    cap = state.infeed.shape[1]
+    rank = jnp.mod(jnp.arange(cap)[None, :] - state.infeed_out[:, None], cap)
+    live = rank < (state.infeed_in - state.infeed_out)[:, None]
+    return by_tag(live, state.infeed < 0)
 
 
 # ----------------------------------------------------------------------- host side
+
+
+def sample_trace(key: jax.Array, params: EnvParams, seconds: float):
+    """Detections of one randomised scenario from t = 0, as a trace would hold them.
+
+    The generator alone (no machine), its rate re-evaluated at control instants as
+    in :mod:`packline.env`: what a training episode's vision detects.
+
+    Args:
+        key: PRNG key of the scenario (as ``reset`` splits it off).
+        params: machine parameters with a randomised scenario.
+        seconds: how long to sample.
+
+    Returns:
+        (times_s, lanes): float64 [N] sorted detection times and int64 [N] lanes.
+    """
+    per, dt = params.cfg.ticks_per_step, params.cfg.dt
+
+    def body(state, tick):
+        state = jax.lax.cond(
+            tick % per == 0, lambda s: update_rate(s, tick, params), lambda s: s, state
+        )
+        state, emit = _source(state, tick, params)
+        return state, emit
+
+    ticks = jnp.arange(round(seconds / dt), dtype=jnp.int32)
+    _, emit = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(draw(key, params))
+    tick, lane = np.nonzero(np.asarray(emit))
+    order = np.lexsort((lane, tick))
+    return np.round(tick[order] * dt, 6), lane[order].astype(np.int64)
 
 
 def steady_scenario(rate_per_min: float, jitter: float = 0.03, cfg: EnvConfig | None = None):

@@ -23,6 +23,7 @@ class Ticks:
     hold: jnp.ndarray  # [] longest hold after the planned place
     delay_steps: jnp.ndarray  # [] (gamma + delta) / dk, control steps
     gamma_steps: jnp.ndarray  # [] gamma / dk, control steps
+    lead: jnp.ndarray  # [] infeed counter -> vision (detection)
 
 
 def to_ticks(seconds, dt: float) -> jnp.ndarray:
@@ -48,4 +49,5 @@ def ticks(params: EnvParams) -> Ticks:
         hold=to_ticks(params.hold_s, dt),
         delay_steps=jnp.round((params.gamma_s + params.delta_s) / dk).astype(jnp.int32),
         gamma_steps=jnp.round(params.gamma_s / dk).astype(jnp.int32),
+        lead=to_ticks(params.counter_lead_s, dt),
     )

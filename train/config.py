@@ -12,11 +12,13 @@ import json
 from typing import Any
 
 # Environment options that a trained policy must be evaluated with.
-ENV_OVERRIDE_KEYS = ("gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s")
+ENV_OVERRIDE_KEYS = (
+    "gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s", "inflow_source",
+)  # fmt: skip
 
-# Options of the training lines alone: how often the randomised scenarios dip and stop
-# (traces ignore it) and the simulation tick (a policy runs at the evaluator's tick).
-TRAINING_ONLY_KEYS = ("event_prob", "dt")
+# Options of the training lines alone: how often the randomised scenarios dip, pause and
+# stop (traces ignore it) and the simulation tick (a policy runs at the evaluator's tick).
+TRAINING_ONLY_KEYS = ("event_prob", "stop_prob", "dt")
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -30,6 +32,9 @@ _FLAG_ALIASES = {
 # Options added after policies were shipped: left out of `to_dict` at their default,
 # so a retrained default policy's file stays byte for byte the shipped one.
 _LATE_DEFAULTS = {"actor_state": False}
+# What a config written before an option existed meant by its absence: policies trained
+# before the infeed counter read the vision's detections.
+_LEGACY_VALUES = {"inflow_source": "vision"}
 
 _HELP = {
     "gamma_s": "control delay gamma [s]",
@@ -41,8 +46,13 @@ _HELP = {
     "dt": "simulation tick of the training lines [s]; a policy is evaluated at the "
     "evaluator's tick (eval.run --dt, 0.05 by default), so a coarser training tick trades "
     "fidelity for speed",
-    "event_prob": "probability of each of the randomised scenario's dip and stoppage "
-    "slots (8 per lane and kind; 0.5: about 8 stoppages per 1800-s episode)",
+    "inflow_source": "what the observation's inflow features count: counter (the infeed "
+    "counter, 8 s ahead of the vision; the spec) or vision (the detections, the paper's "
+    "literal features; an ablation)",
+    "event_prob": "probability of each of the randomised scenario's dip and short-gap "
+    "slots (8 per lane and kind; 0.5: about 4 gaps of 1-2 s per lane per 1800-s episode)",
+    "stop_prob": "probability of each of the randomised scenario's stoppage slots (8 per "
+    "lane; stoppages of 2-8 s followed by a catch-up surge; 0: none, the judged kind)",
     "mu_prod": "reward weight of a lost product",
     "mu_box": "reward weight of a lost empty box",
     "mu_partial": "reward weight of a lost partly filled box",
@@ -93,7 +103,9 @@ class PPOConfig:
         gamma_s, delta_s, obs_matching, history, inflow_window_s, episode_s:
             environment options, passed to `env.make_params`.
         mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
-        event_prob: how often the randomised training scenarios dip and stop.
+        inflow_source: what the inflow features count, "counter" or "vision".
+        event_prob: how often the randomised training scenarios dip and pause.
+        stop_prob: how often they stop (with a catch-up); 0 by default.
         dt: simulation tick of the training lines (not an evaluation option).
         seed: PRNG seed.
         num_envs: parallel environments N.
@@ -134,8 +146,10 @@ class PPOConfig:
     obs_matching: bool = True
     history: int = 30
     inflow_window_s: float = 10.0
+    inflow_source: str = "counter"
     episode_s: float = 1800.0
     event_prob: float = 0.5
+    stop_prob: float = 0.0
     dt: float = 0.05
     mu_prod: float = 1.0
     mu_box: float = 5.0
@@ -186,6 +200,8 @@ class PPOConfig:
             )
         if self.actor_state and not self.privileged_critic:
             raise ValueError("actor_state needs privileged_critic (the actor reads its prefix)")
+        if self.inflow_source not in ("counter", "vision"):
+            raise ValueError(f"inflow_source must be counter or vision, got {self.inflow_source!r}")
         for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -235,8 +251,14 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PPOConfig:
-        """Inverse of `to_dict`; unknown keys raise ValueError."""
+        """Inverse of `to_dict`; unknown keys raise ValueError.
+
+        A field missing from ``d`` takes its default, except an option that changed
+        meaning when it was added (``_LEGACY_VALUES``): a config written before the
+        infeed counter trained on the vision's detections.
+        """
         known = {f.name for f in dataclasses.fields(cls)}
+        d = {**_LEGACY_VALUES, **d}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown PPOConfig fields: {unknown}")

@@ -25,18 +25,21 @@ def constant_act(speed):
 def run(params, key, kind: str, n: int, speed=0.142):
     """Reset and run ``n`` control steps; returns the final state.
 
-    kind: "constant" (``speed`` m/s), "baseline", or "random" (uniform actions in
+    kind: "constant" (``speed`` m/s), "baseline", "counterff", or "random" (uniform actions in
     [-1, 1] changing every step, from ``key``).
     """
     k_reset, k_act = jax.random.split(key)
     state = env.reset(k_reset, params)
     base = controllers.baseline()
+    counterff = controllers.counter_feed_forward()
 
     def body(s, k):
         if kind == "constant":
             a = env.action_of_speed(speed, params)
         elif kind == "baseline":
             a = base(s, params)
+        elif kind == "counterff":
+            a = counterff(s, params)
         else:
             a = jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0)
         s, *_ = env.step(s, a, params)

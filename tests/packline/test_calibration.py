@@ -69,6 +69,17 @@ def test_baseline_keeps_boxes_full_but_loses_products_and_brakes_hard(baseline_r
     assert inval > 0 and replanned >= 0.9 * inval
 
 
+def test_counter_feed_forward_packs_998_with_full_boxes(traces):
+    """With the counter, the feed-forward of the counted inflow at the default delays:
+    >= 99.8 % and no partly filled box on most validation traces (machine.md)."""
+    met = []
+    for t in traces:
+        m = summary(run(_trace_params(t), jax.random.PRNGKey(0), "counterff", int(t.duration_s)))
+        assert m["products_detected"] == len(t)
+        met.append(m["performance_pct"] >= 99.8 and m["lost_partial_boxes"] == 0)
+    assert sum(met) >= 5, met
+
+
 @pytest.mark.parametrize("rate", [120.0, 127.5, 135.0])
 def test_steady_inflow_at_0998_matched(rate):
     """Steady inflow (3 % jitter), constant 0.998 x matched speed, 600 s.

@@ -62,28 +62,38 @@ def test_jitter_on_can_invalidate_committed_plans():
 
 @pytest.mark.parametrize("index", [0, 4])
 def test_halving_the_tick(index):
-    """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1."""
+    """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1.
+
+    Checked for the constant speed and the counter's feed-forward. The baseline's
+    lost products are chaotic on the validation set of 2026-12-16: one critical box
+    more or less sets off a 30 % slow-down, so its count moves as much between two
+    warm-up seeds at one tick as between the two ticks (scenario_2: 30 and 14 at
+    0.05 s, 19 and 31 at 0.025 s); for it only the boxes out are compared.
+    """
     trace = load_validation_traces()[index]
     out = {}
+    kinds = (("constant", 8.0), ("counterff", 8.0), ("baseline", 0.0))
     for dt in (0.05, 0.025):
-        for kind, delta in (("constant", 8.0), ("baseline", 0.0)):
+        for kind, delta in kinds:
             p = trace_params(trace.times_s, trace.lanes, EnvConfig(dt=dt), delta_s=delta)
             n = sc.replay_steps(trace.times_s, p.cfg)
             out[dt, kind] = summary(run(p, jax.random.PRNGKey(0), kind, n, float(p.v_nominal)))
-    for kind in ("constant", "baseline"):
+    for kind, _ in kinds:
         a, b = out[0.05, kind], out[0.025, kind]
         assert a["products_detected"] == b["products_detected"] == len(trace)
-        tol = max(2, 0.1 * max(a["products_lost"], b["products_lost"]))
-        assert abs(a["products_lost"] - b["products_lost"]) <= tol, (kind, a, b)
         assert abs(a["boxes_out"] - b["boxes_out"]) <= 1, kind
+        if kind != "baseline":
+            tol = max(2, 0.1 * max(a["products_lost"], b["products_lost"]))
+            assert abs(a["products_lost"] - b["products_lost"]) <= tol, (kind, a, b)
 
 
 def test_matched_observation_ignores_later_arrivals():
     """Two runs differing only in arrivals after k observe the same line at k."""
     times, lanes = synthetic_trace([(200.0, 127.5)], 200.0, seed=3)
     cut = 90.0
-    keep = times < cut
-    other_t = np.concatenate([times[keep], cut + 0.5 + np.arange(40) * 0.4])
+    # what passes the infeed counter (8 s ahead of the vision) after k = 90 s differs
+    keep = times < cut + 8.0
+    other_t = np.concatenate([times[keep], cut + 8.5 + np.arange(40) * 0.4])
     other_l = np.concatenate([lanes[keep], np.arange(40) % 2])
     obs = []
     for t, ln in ((times, lanes), (other_t, other_l)):
@@ -131,7 +141,8 @@ def _randomised_detections(params, key, seconds: float):
         state = jax.lax.cond(
             tick % per == 0, lambda s: sc.update_rate(s, tick, params), lambda s: s, state
         )
-        return sc.arrivals(state, tick, params)
+        state, _, arrive = sc.arrivals(state, tick, jnp.int32(0), params)  # counter at the vision
+        return state, arrive
 
     first = sc.draw(key, params)
     ticks = jnp.arange(round(seconds / params.cfg.dt))
@@ -161,18 +172,31 @@ def test_randomised_gaps_keep_the_drawn_rate_and_spread():
         assert gaps.min() >= h - p.cfg.dt
 
 
-def test_event_prob_sets_how_often_lanes_stop():
-    # 8 stoppage slots per lane: event_prob 0.5 draws about 8 stoppages per episode
-    # over both lanes, 0.1 about 1.6, 0 none; a probability outside [0, 1] is refused.
-    def stops(prob):
-        p = make_params(event_prob=prob)
-        keys = jax.random.split(jax.random.PRNGKey(5), 200)
-        draws = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))(keys, p)
-        return float(jnp.mean(jnp.sum(draws.stop_start < 2**29, axis=(1, 2))))
+def test_event_and_stop_probabilities_set_how_often_lanes_pause_and_stop():
+    # 8 gap slots and 8 stoppage slots per lane: event_prob 0.5 draws about 8 short
+    # gaps per episode over both lanes, stop_prob (0 by default: the judged kind) the
+    # stoppages; a probability outside [0, 1] is refused.
+    e = EnvConfig().scenario_events
 
+    def draws(**over):
+        p = make_params(**over)
+        keys = jax.random.split(jax.random.PRNGKey(5), 200)
+        d = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))(keys, p)
+        on = np.asarray(d.stop_start < 2**29)
+        length = np.asarray(d.stop_end - d.stop_start) * p.cfg.dt
+        return on[:, :, :e], on[:, :, e:], length[:, :, :e], np.asarray(d.stop_catchup)
+
+    gaps, stops, gap_len, catchup = draws()
     assert make_params(event_prob=0.1).scenario.event_prob.dtype == jnp.float32
-    assert stops(0.5) == pytest.approx(8.0, abs=0.6)
-    assert stops(0.1) == pytest.approx(1.6, abs=0.4)
-    assert stops(0.0) == 0.0
-    with pytest.raises(ValueError, match="event_prob"):
-        make_params(event_prob=1.5)
+    assert gaps.sum(axis=(1, 2)).mean() == pytest.approx(8.0, abs=0.6)
+    assert stops.sum() == 0
+    assert gap_len[gaps].min() >= 1.0 - 1e-6 and gap_len[gaps].max() <= 2.0 + 1e-6
+    assert not catchup[:, :, :e].any() and catchup[:, :, e:].all()
+    gaps, stops, _, _ = draws(event_prob=0.1, stop_prob=0.25)
+    assert gaps.sum(axis=(1, 2)).mean() == pytest.approx(1.6, abs=0.4)
+    assert stops.sum(axis=(1, 2)).mean() == pytest.approx(4.0, abs=0.5)
+    gaps, stops, _, _ = draws(event_prob=0.0)
+    assert gaps.sum() == 0 and stops.sum() == 0
+    for name in ("event_prob", "stop_prob"):
+        with pytest.raises(ValueError, match=name):
+            make_params(**{name: 1.5})

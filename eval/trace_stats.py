@@ -1,0 +1,316 @@
+"""Inflow statistics of product-detection traces, per trace and lane.
+
+Usage:
+    python -m eval.trace_stats [FILE_OR_FOLDER ...] [--json OUT]
+
+Without arguments the validation traces shipped with the package are measured;
+a folder stands for every ``*.csv`` in it, sorted by name. One row per trace and
+lane (0 and 1) is printed, then the minimum and maximum of every column over all
+rows. The numbers are meant to sit next to the randomised training-scenario
+generator's ranges, to show what the recorded traces hold:
+
+* ``duration_s``: the trace's duration (last detection rounded up to the second),
+  ``products``: detections of the lane;
+* ``rate_mean_per_min``: products / duration, in products per minute;
+* ``rate_60s_min/max_per_min``: rate over non-overlapping whole minutes
+  ``[60 k, 60 (k + 1))`` (``None`` for a trace shorter than a minute);
+* ``rate_10s_min/max_per_min``: rate over 10-s windows ``[s, s + 10)`` sliding by
+  1 s (``None`` for a trace shorter than 10 s);
+* ``interarrival_cv``: std / mean of the within-lane gaps (population std), and
+  ``gap_min_s``: the shortest of them (``None`` with fewer than two products);
+* ``gaps_over_1s``: within-lane gaps longer than 1 s, ``gap_longest_s`` the longest
+  of them and ``gap_missing_max`` the most products missing in one, estimated as
+  ``round(gap * mean rate) - 1`` with the lane's mean rate over the trace (gaps are
+  rounded to the microsecond, below the traces' millisecond resolution);
+* ``drift_rel``: (max - min) of the 60-s-window rate over the mean rate;
+* ``stoppage``: a crude flag, any within-lane gap longer than 4 s.
+
+Errors (a missing path, a folder without CSV, a malformed trace) are printed as
+``error: ...`` and give exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from packline import traces as tr
+
+LANES = (0, 1)
+GAP_S = 1.0  # a within-lane gap longer than this counts as a gap
+STOPPAGE_S = 4.0  # a within-lane gap longer than this flags a stoppage
+MINUTE_S = 60.0
+WINDOW_S = 10.0  # sliding window for the short-term rate
+WINDOW_STEP_S = 1.0
+
+# (key, printed label, format) of every column of a row.
+COLUMNS = (
+    ("trace", "trace", "{}"),
+    ("lane", "lane", "{:d}"),
+    ("duration_s", "dur [s]", "{:.0f}"),
+    ("products", "products", "{:d}"),
+    ("rate_mean_per_min", "mean [/min]", "{:.1f}"),
+    ("rate_60s_min_per_min", "60s min [/min]", "{:.1f}"),
+    ("rate_60s_max_per_min", "60s max [/min]", "{:.1f}"),
+    ("rate_10s_min_per_min", "10s min [/min]", "{:.1f}"),
+    ("rate_10s_max_per_min", "10s max [/min]", "{:.1f}"),
+    ("interarrival_cv", "CV", "{:.3f}"),
+    ("gap_min_s", "min gap [s]", "{:.3f}"),
+    ("gaps_over_1s", "gaps>1s", "{:d}"),
+    ("gap_longest_s", "longest [s]", "{:.3f}"),
+    ("gap_missing_max", "max missing", "{:d}"),
+    ("drift_rel", "drift [rel]", "{:.3f}"),
+    ("stoppage", "stop>4s", "{}"),
+)
+# Columns summarised by min / max over all rows.
+NUMERIC = tuple(key for key, _, _ in COLUMNS if key not in ("trace", "lane"))
+
+
+def window_counts(times_s: np.ndarray, starts_s: np.ndarray, width_s: float) -> np.ndarray:
+    """Counts the detections in each window ``[start, start + width)``.
+
+    Args:
+        times_s: Sorted detection times, in s.
+        starts_s: Window starts, in s.
+        width_s: Window width, in s.
+
+    Returns:
+        int ``[len(starts_s)]`` counts.
+    """
+    hi = np.searchsorted(times_s, starts_s + width_s, side="left")
+    lo = np.searchsorted(times_s, starts_s, side="left")
+    return hi - lo
+
+
+def window_rates(
+    times_s: np.ndarray, duration_s: float, width_s: float, step_s: float
+) -> tuple[float | None, float | None]:
+    """Minimum and maximum rate over windows that lie wholly inside the trace.
+
+    Args:
+        times_s: Sorted detection times of one lane, in s.
+        duration_s: Duration of the trace, in s.
+        width_s: Window width, in s.
+        step_s: Distance between window starts, in s.
+
+    Returns:
+        ``(min, max)`` in products per minute, or ``(None, None)`` if the trace is
+        shorter than one window.
+    """
+    n_windows = int(math.floor((duration_s - width_s) / step_s + 1e-9)) + 1
+    if n_windows < 1:
+        return None, None
+    starts = np.arange(n_windows) * step_s
+    rates = window_counts(times_s, starts, width_s) * (MINUTE_S / width_s)
+    return float(rates.min()), float(rates.max())
+
+
+def gap_stats(times_s: np.ndarray, rate_per_s: float | None) -> dict:
+    """Interarrival statistics of one lane.
+
+    Args:
+        times_s: Sorted detection times of one lane, in s.
+        rate_per_s: The lane's mean rate over the trace, in products per s, used to
+            estimate the products missing in each long gap.
+
+    Returns:
+        The ``interarrival_cv``, ``gap_min_s``, ``gaps_over_1s``, ``gap_longest_s``,
+        ``gap_missing_max`` and ``stoppage`` entries of a row.
+    """
+    gaps = np.round(np.diff(times_s), 6)  # a 1.000-s gap is not a gap, whatever the float error
+    long = gaps[gaps > GAP_S]
+    missing = np.round(long * (rate_per_s or 0.0)) - 1 if len(long) else np.zeros(1)
+    mean = float(gaps.mean()) if len(gaps) else 0.0
+    return {
+        "interarrival_cv": float(gaps.std() / mean) if mean > 0 else None,
+        "gap_min_s": float(gaps.min()) if len(gaps) else None,
+        "gaps_over_1s": int(len(long)),
+        "gap_longest_s": float(long.max()) if len(long) else None,
+        "gap_missing_max": int(max(missing.max(), 0)),
+        "stoppage": bool(len(gaps) and gaps.max() > STOPPAGE_S),
+    }
+
+
+def lane_stats(times_s: np.ndarray, duration_s: float) -> dict:
+    """Rate and gap statistics of one lane (every row entry but trace and lane).
+
+    Args:
+        times_s: Sorted detection times of the lane, in s.
+        duration_s: Duration of the trace, in s.
+
+    Returns:
+        The row entries from ``duration_s`` on, see the module docstring.
+    """
+    rate = len(times_s) / duration_s if duration_s > 0 else None
+    min60, max60 = window_rates(times_s, duration_s, MINUTE_S, MINUTE_S)
+    min10, max10 = window_rates(times_s, duration_s, WINDOW_S, WINDOW_STEP_S)
+    drift = (max60 - min60) / (rate * MINUTE_S) if rate and min60 is not None else None
+    return {
+        "duration_s": float(duration_s),
+        "products": int(len(times_s)),
+        "rate_mean_per_min": rate * MINUTE_S if rate is not None else None,
+        "rate_60s_min_per_min": min60,
+        "rate_60s_max_per_min": max60,
+        "rate_10s_min_per_min": min10,
+        "rate_10s_max_per_min": max10,
+        **gap_stats(times_s, rate),
+        "drift_rel": drift,
+    }
+
+
+def trace_stats(trace: tr.Trace) -> list[dict]:
+    """Inflow statistics of a trace, one row per lane.
+
+    Args:
+        trace: A loaded trace.
+
+    Returns:
+        One dict per lane 0 and 1, with the keys of ``COLUMNS``.
+    """
+    rows = []
+    for lane in LANES:
+        times = np.asarray(trace.times_s)[np.asarray(trace.lanes) == lane]
+        row = {"trace": trace.name, "lane": lane, **lane_stats(times, trace.duration_s)}
+        rows.append({key: row[key] for key, _, _ in COLUMNS})
+    return rows
+
+
+def summary(rows: list[dict]) -> dict:
+    """Minimum and maximum of every numeric column over all rows.
+
+    Args:
+        rows: Rows of :func:`trace_stats`.
+
+    Returns:
+        ``{key: {"min": ..., "max": ...}}``; ``None`` entries are left out, and a
+        column without any value gives ``None`` for both.
+    """
+    out = {}
+    for key in NUMERIC:
+        values = [r[key] for r in rows if r[key] is not None]
+        out[key] = {"min": min(values, default=None), "max": max(values, default=None)}
+    return out
+
+
+def _cell(value, fmt: str) -> str:
+    """One table cell, ``-`` for a missing value."""
+    return "-" if value is None else fmt.format(value)
+
+
+def format_table(rows: list[dict], summ: dict) -> str:
+    """The aligned text table: a row per trace and lane, then min and max rows.
+
+    Args:
+        rows: Rows of :func:`trace_stats`.
+        summ: Their :func:`summary`.
+
+    Returns:
+        The table, lines joined by newlines.
+    """
+    lines = [[label for _, label, _ in COLUMNS]]
+    lines += [[_cell(r[key], fmt) for key, _, fmt in COLUMNS] for r in rows]
+    for stat in ("min", "max"):
+        cells = {key: _cell(summ[key][stat], fmt) for key, _, fmt in COLUMNS if key in summ}
+        lines.append([f"all {stat}", ""] + [cells[key] for key in NUMERIC])
+    widths = [max(len(line[i]) for line in lines) for i in range(len(COLUMNS))]
+    text = [
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(ln, widths)))
+        for ln in lines
+    ]
+    rule = "-" * len(text[0])
+    return "\n".join([text[0], rule, *text[1:-2], rule, *text[-2:]])
+
+
+def trace_paths(args: list[str]) -> list[Path]:
+    """The CSV files named by the command line, folders expanded.
+
+    Args:
+        args: Files or folders; a folder stands for its ``*.csv``, sorted.
+
+    Returns:
+        The files, in order.
+
+    Raises:
+        FileNotFoundError: For a path that does not exist or a folder without CSV.
+    """
+    paths = []
+    for arg in args:
+        path = Path(arg)
+        if path.is_dir():
+            found = sorted(path.glob("*.csv"))
+            if not found:
+                raise FileNotFoundError(f"no *.csv file in folder {arg}")
+            paths += found
+        elif path.exists():
+            paths.append(path)
+        else:
+            raise FileNotFoundError(f"no such file or folder: {arg}")
+    return paths
+
+
+def load(args: list[str]) -> list[tr.Trace]:
+    """Loads the traces named on the command line, or the validation traces.
+
+    Args:
+        args: Files or folders; empty for the packaged validation traces.
+
+    Returns:
+        The traces, in order.
+
+    Raises:
+        FileNotFoundError: For a missing path or a folder without CSV.
+        TraceError: For a malformed trace.
+    """
+    if not args:
+        return tr.load_validation_traces()
+    return [tr.load_trace(path) for path in trace_paths(args)]
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command-line parser."""
+    p = argparse.ArgumentParser(
+        prog="python -m eval.trace_stats",
+        description="Inflow statistics (rates, interarrival CV, gaps, drift) of detection "
+        "traces, per trace and lane.",
+    )
+    p.add_argument(
+        "paths",
+        nargs="*",
+        metavar="FILE_OR_FOLDER",
+        help="trace CSV files or folders of them (default: the packaged validation traces)",
+    )
+    p.add_argument("--json", metavar="OUT", help="also write the rows and summary as JSON")
+    return p
+
+
+def main(argv=None) -> int:
+    """Runs the command line.
+
+    Args:
+        argv: Arguments without the program name; ``None`` for ``sys.argv[1:]``.
+
+    Returns:
+        The exit status: 0, or 2 on an error.
+    """
+    args = parser().parse_args(argv)
+    try:
+        rows = [row for trace in load(args.paths) for row in trace_stats(trace)]
+        summ = summary(rows)
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as f:
+                json.dump({"traces": rows, "summary": summ}, f, indent=2)
+                f.write("\n")
+    except (tr.TraceError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(format_table(rows, summ))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

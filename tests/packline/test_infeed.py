@@ -1,0 +1,156 @@
+"""The infeed counter: 8 s ahead of the vision, its own exact account, and the
+observation's inflow features reading it (machine.md, revised 2026-12-16)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import controllers as ec
+from eval.run import replay_setup
+from eval.runs import trace_params as eval_trace_params
+from packline import controllers, env
+from packline import scenarios as sc
+from packline.config import EnvConfig
+from packline.traces import load_validation_traces
+from tests.packline.helpers import run, synthetic_trace, trace_params
+
+K = 90  # the control instant compared (s)
+INFLOW = [2, 3]  # newest frame: inflow features of lane 0 and lane 1
+PRODUCTS = [5, 6, 8, 9]  # newest frame: product distances and their presence flags
+
+
+def _observe_at(times, lanes, k=K, **over):
+    p = trace_params(times, lanes, **over)
+    state = run(p, jax.random.PRNGKey(0), "constant", k, float(p.v_nominal))
+    return np.asarray(env.observe(state, p)).reshape(p.cfg.history, -1)
+
+
+def _base():
+    return synthetic_trace([(200.0, 127.5)], 200.0, seed=3)
+
+
+def test_matched_observation_does_not_see_what_passes_the_counter_after_k():
+    times, lanes = _base()
+    keep = times < K + 8.0  # passed the counter before k
+    later_t = np.concatenate([times[keep], K + 8.05 + np.arange(60) * 0.36])
+    later_l = np.concatenate([lanes[keep], np.arange(60) % 2])
+    for matching in (True, False):
+        a = _observe_at(times, lanes, obs_matching=matching)
+        b = _observe_at(later_t, later_l, obs_matching=matching)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_what_passed_the_counter_before_k_moves_only_the_inflow_feature():
+    times, lanes = _base()
+    # Products detected in [k, k + 8) are on the infeed at k: counted, not yet detected.
+    on_infeed = (times >= K + 1.0) & (times < K + 7.0) & (lanes == 1)
+    a = _observe_at(times, lanes)
+    b = _observe_at(times[~on_infeed], lanes[~on_infeed])
+    assert a[-1, INFLOW[1]] > b[-1, INFLOW[1]]  # lane 1 counted fewer
+    assert a[-1, INFLOW[0]] == b[-1, INFLOW[0]]
+    # ... and products on the infeed never reach the product-distance features.
+    np.testing.assert_array_equal(a[:, PRODUCTS], b[:, PRODUCTS])
+    np.testing.assert_array_equal(a[:, [0, 1, 4, 7]], b[:, [0, 1, 4, 7]])
+
+
+def test_vision_source_counts_detections_instead():
+    times, lanes = _base()
+    on_infeed = (times >= K + 1.0) & (times < K + 7.0) & (lanes == 1)
+    cfg = EnvConfig(inflow_source="vision")
+    a = _observe_at(times, lanes, cfg=cfg)
+    b = _observe_at(times[~on_infeed], lanes[~on_infeed], cfg=cfg)
+    np.testing.assert_array_equal(a, b)  # not detected yet: the vision has not seen them
+    with pytest.raises(ValueError, match="inflow_source"):
+        EnvConfig(inflow_source="camera")
+
+
+def test_the_counter_leads_the_vision_by_its_lead():
+    """Counted features at k equal the vision's count over [k - 2, k + 8)."""
+    times, lanes = _base()
+    obs = _observe_at(times, lanes)
+    for lane in (0, 1):
+        n = np.count_nonzero((lanes == lane) & (times >= K - 2) & (times < K + 8))
+        expected = 2.0 * (n * 6.0) / 200.0 - 1.0  # per min over 10 s, mapped to [-1, 1]
+        assert obs[-1, INFLOW[lane]] == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("lead_s", [8.0, 3.0, 0.0])
+def test_a_replayed_trace_is_detected_at_its_recorded_instants(lead_s):
+    times, lanes = synthetic_trace([(60.0, 130.0), (60.0, 110.0)], 120.0, seed=5)
+    p = trace_params(times, lanes, counter_lead_s=lead_s, warmup_s=20.0)
+    lead = round(lead_s / p.cfg.dt)
+    first = -p.cfg.warmup_steps * p.cfg.ticks_per_step
+    state, counted = sc.fill_infeed(sc.draw(jax.random.PRNGKey(1), p), first, lead, p)
+    ticks = jnp.arange(first, round(125.0 / p.cfg.dt))
+
+    def body(s, tick):
+        s, passed, arrive = sc.arrivals(s, tick, lead, p)
+        return s, (passed, arrive)
+
+    _, (passed, arrive) = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(state)
+    ticks = np.asarray(ticks)
+    for lane in (0, 1):
+        recorded = np.rint(times[lanes == lane] / p.cfg.dt).astype(int)
+        seen = ticks[np.asarray(arrive[:, lane])]
+        np.testing.assert_array_equal(seen[seen >= 0], recorded)
+        counted_at = ticks[np.asarray(passed[:, lane])]
+        np.testing.assert_array_equal(counted_at[counted_at + lead >= 0], recorded - lead)
+    assert int(counted[0]) == 0  # the full infeed is warm-up (empty when lead is 0)
+    assert (int(counted[1]) > 0) == (lead > 0)
+
+
+def test_the_infeed_keeps_an_exact_account_every_step():
+    """counted = detected + on the infeed, by tag, randomised and replayed, every step."""
+    times, lanes = _base()
+    for p in (env.make_params(), trace_params(times, lanes)):
+
+        @jax.jit
+        def balances(key, p=p):
+            s = env.reset(key, p)
+
+            def body(s, _):
+                s, *_ = env.step(s, jnp.float32(0.0), p)
+                return s, (env.infeed_balance(s), sc.on_infeed(s.inflow))
+
+            return jax.lax.scan(body, s, None, length=150)
+
+        final, (residual, on) = balances(jax.random.PRNGKey(2))
+        np.testing.assert_array_equal(np.asarray(residual), 0)
+        assert int(np.asarray(on).sum(axis=1).min()) > 20  # the infeed is never empty
+        assert int(final.counters.counted[0]) > int(final.counters.detected[0]) > 500
+
+
+def test_infeed_capacity_is_checked():
+    times = np.round(np.arange(0.0, 30.0, 0.1), 3)  # 10 products/s in lane 0
+    lanes = np.zeros_like(times, dtype=int)
+    with pytest.raises(ValueError, match="infeed_capacity"):
+        trace_params(times, lanes)
+    with pytest.raises(ValueError, match="counter_lead_s"):
+        env.make_params(counter_lead_s=0.123)
+
+
+def test_counterff_commands_what_the_oracle_reads_from_every_validation_trace():
+    """counterff (causal) = oracle:6:1 (clairvoyant) at every step k >= 2 s."""
+    traces = load_validation_traces()
+    cfg, over, cap = replay_setup(traces, {"delta_s": 8.0}, 0.05, 60.0)
+    ff, orc = controllers.counter_feed_forward(), controllers.oracle(6.0, factor=1.0)
+
+    @jax.jit
+    def actions(p):
+        s = env.reset(jax.random.PRNGKey(0), p)
+
+        def body(s, _):
+            a, b = ff(s, p), orc(s, p)
+            s, *_ = env.step(s, a, p)
+            return s, (a, b)
+
+        return jax.lax.scan(body, s, None, length=800)[1]
+
+    for trace in traces:
+        p = eval_trace_params(trace, cfg, cap, **over)
+        n = sc.replay_steps(trace.times_s, p.cfg)
+        a, b = (np.asarray(x)[2:n] for x in actions(p))
+        np.testing.assert_array_equal(a, b, err_msg=trace.name)
+        assert np.ptp(a) > 0.1  # the inflow moved: the equality is not of constants
+    assert ec.parse("counterff").kind == "counterff"
