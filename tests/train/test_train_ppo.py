@@ -85,7 +85,7 @@ def test_policy_roundtrip_identical_actions(run_a, tmp_path):
     pol = load_policy(path)
     jax.tree_util.tree_map(np.testing.assert_array_equal, pol.params, state.params)
     want = {"gamma_s": 1.0, "delta_s": 8.0, "obs_matching": True, "history": 4}
-    assert pol.env_overrides == {**want, "inflow_window_s": 10.0}
+    assert pol.env_overrides == {**want, "inflow_window_s": 10.0, "inflow_source": "counter"}
     obs = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (32, pol.obs_dim))
     a = jax.jit(jax.vmap(pol.act))(obs)
     assert a.dtype == jnp.float32 and a.shape == (32,)
@@ -400,6 +400,16 @@ def test_config_flags_and_json():
     assert PPOConfig.from_dict(json.loads(on.to_json())) == on
     with pytest.raises(ValueError, match="unknown"):
         PPOConfig.from_dict({"bogus": 1})
+    # The inflow source is written, and a config from before the counter read the vision.
+    assert cfg.to_dict()["inflow_source"] == "counter"
+    assert cfg.env_overrides["inflow_source"] == "counter"
+    old = {k: v for k, v in cfg.to_dict().items() if k != "inflow_source"}
+    assert PPOConfig.from_dict(old).inflow_source == "vision"
+    vision = config_from_args(parser.parse_args(["--inflow-source", "vision"]))
+    assert penv.make_params(**vision.env_kwargs).cfg.inflow_source == "vision"
+    with pytest.raises(ValueError, match="inflow_source"):
+        PPOConfig(inflow_source="camera")
+    assert penv.make_params(**PPOConfig(stop_prob=0.3).env_kwargs).scenario.stop_prob == 0.3
     with pytest.raises(ValueError, match="divisible"):
         PPOConfig(num_envs=3, rollout_len=5, num_minibatches=4)
 

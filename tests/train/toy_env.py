@@ -52,6 +52,8 @@ def make_params(
     inflow_window_s=10.0,
     event_prob=0.5,
     dt=0.05,
+    inflow_source="counter",
+    stop_prob=0.0,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
@@ -59,7 +61,8 @@ def make_params(
     are accepted (the trainer passes them) and ignored: the toy task has its own
     tracking reward.
     """
-    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob, dt
+    del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob, dt, inflow_source
+    del stop_prob
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),
