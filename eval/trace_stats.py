@@ -1,7 +1,7 @@
 """Inflow statistics of product-detection traces, per trace and lane.
 
 Usage:
-    python -m eval.trace_stats [FILE_OR_FOLDER ...] [--json OUT]
+    python -m eval.trace_stats [FILE_OR_FOLDER ... | --generated N [--stop-prob P]] [--json OUT]
 
 Without arguments the validation traces shipped with the package are measured;
 a folder stands for every ``*.csv`` in it, sorted by name. One row per trace and
@@ -271,6 +271,31 @@ def load(args: list[str]) -> list[tr.Trace]:
     return [tr.load_trace(path) for path in trace_paths(args)]
 
 
+def generated(n: int, seconds: float = 600.0, seed: int = 0, **overrides) -> list[tr.Trace]:
+    """``n`` scenarios of the randomised training generator, as traces.
+
+    Args:
+        n: how many scenarios (one PRNG key each, from ``seed``).
+        seconds: length of each.
+        seed: PRNG seed.
+        **overrides: machine parameters (``stop_prob=0.25``), as ``make_params``.
+
+    Returns:
+        Traces named ``generated_<i>`` (no file behind them).
+    """
+    import jax
+
+    from packline import env
+    from packline import scenarios as sc
+
+    params = env.make_params(**overrides)
+    out = []
+    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(seed), n)):
+        times, lanes = sc.sample_trace(key, params, seconds)
+        out.append(tr.Trace(name=f"generated_{i + 1}", path="", times_s=times, lanes=lanes))
+    return out
+
+
 def parser() -> argparse.ArgumentParser:
     """The command-line parser."""
     p = argparse.ArgumentParser(
@@ -283,6 +308,18 @@ def parser() -> argparse.ArgumentParser:
         nargs="*",
         metavar="FILE_OR_FOLDER",
         help="trace CSV files or folders of them (default: the packaged validation traces)",
+    )
+    p.add_argument(
+        "--generated",
+        type=int,
+        metavar="N",
+        help="measure N scenarios of the training generator (600 s each) instead",
+    )
+    p.add_argument(
+        "--stop-prob",
+        type=float,
+        default=0.0,
+        help="with --generated: the generator's stoppage probability (default 0, the default)",
     )
     p.add_argument("--json", metavar="OUT", help="also write the rows and summary as JSON")
     return p
@@ -299,13 +336,19 @@ def main(argv=None) -> int:
     """
     args = parser().parse_args(argv)
     try:
-        rows = [row for trace in load(args.paths) for row in trace_stats(trace)]
+        if args.generated is not None:
+            if args.generated < 1 or args.paths:
+                raise ValueError("--generated takes a count >= 1 and no trace paths")
+            traces = generated(args.generated, stop_prob=args.stop_prob)
+        else:
+            traces = load(args.paths)
+        rows = [row for trace in traces for row in trace_stats(trace)]
         summ = summary(rows)
         if args.json:
             with open(args.json, "w", encoding="utf-8") as f:
                 json.dump({"traces": rows, "summary": summ}, f, indent=2)
                 f.write("\n")
-    except (tr.TraceError, OSError) as err:
+    except (tr.TraceError, OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(format_table(rows, summ))
