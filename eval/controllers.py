@@ -73,7 +73,7 @@ def parse(spec: str) -> ControllerSpec:
             "counterff", "counterff", lambda p: pc.counter_feed_forward(), 8.0, {}
         )
     if kind == "rl":
-        return _rl(Path(arg) if arg else shipped_policy_path())
+        return _rl(Path(arg) if arg else shipped_policy_path(), "rl" if not arg else None)
     if kind == "oracle":
         return _oracle(arg)
     raise ValueError(
@@ -119,7 +119,7 @@ def _constant(arg: str) -> ControllerSpec:
     return ControllerSpec(f"constant:{speed:g}", "constant", lambda p: pc.constant(speed), 8.0, {})
 
 
-def _rl(path: Path) -> ControllerSpec:
+def _rl(path: Path, name: str | None = None) -> ControllerSpec:
     from train.policy import load_policy  # jax-heavy; only when asked for
 
     if not path.is_file():
@@ -136,4 +136,5 @@ def _rl(path: Path) -> ControllerSpec:
         return act
 
     overrides = dict(policy.env_overrides)
-    return ControllerSpec(f"rl:{path}", "rl", make, float(overrides.get("delta_s", 8.0)), overrides)
+    delta = float(overrides.get("delta_s", 8.0))
+    return ControllerSpec(name or f"rl:{path}", "rl", make, delta, overrides)

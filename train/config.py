@@ -154,14 +154,14 @@ class PPOConfig:
     mu_prod: float = 1.0
     mu_box: float = 5.0
     mu_partial: float = 5.0
-    zeta: float = 20.0
+    zeta: float = 5.0
     # Run.
     seed: int = 0
     num_envs: int = 256
     rollout_len: int = 64
     num_minibatches: int = 8
     update_epochs: int = 4
-    total_env_steps: int = 12_000_000
+    total_env_steps: int = 10_000_000
     # Optimiser.
     lr: float = 3e-4
     lr_end_frac: float = 0.0
@@ -178,7 +178,7 @@ class PPOConfig:
     init_log_std: float = -2.0
     privileged_critic: bool = True
     actor_state: bool = False
-    ff_prior: bool = False
+    ff_prior: bool = True
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True

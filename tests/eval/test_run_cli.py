@@ -6,6 +6,7 @@ import pytest
 
 from eval import controllers as ec
 from eval import run as er
+from packline import env
 
 
 def _write(path, text):
@@ -61,6 +62,10 @@ def test_controller_specs():
         with pytest.raises(ValueError, match="oracle lead"):
             ec.parse(bad)
     assert ec.parse("oracle:6:0.999").name == "oracle:6:0.999"
+    cff = ec.parse("counterff")
+    assert (cff.name, cff.kind, cff.delta_s) == ("counterff", "counterff", 8.0)
+    with pytest.raises(ValueError, match="unknown controller"):
+        ec.parse("counterff:3")
     for bad in ("oracle:6:slow", "oracle:6:0", "oracle:8:nan"):
         with pytest.raises(ValueError, match="oracle speed factor"):
             ec.parse(bad)
@@ -196,3 +201,13 @@ def test_actor_state_policy_reads_the_hidden_line(tmp_path):
     np.testing.assert_allclose(act(state, p), pol.act(full, p), rtol=1e-6)
     with pytest.raises(ValueError, match="expects observations"):
         pol.act(env.observe(state, p), p)
+
+
+def test_shipped_policies_carry_their_inflow_source():
+    """rl:PATH evaluates a policy with the inflow features it was trained on."""
+    shipped = ec.parse("rl")
+    assert shipped.name == "rl" and shipped.env_overrides["inflow_source"] == "counter"
+    vision = ec.shipped_policy_path().with_name("ppo_vision.msgpack")
+    assert ec.parse(f"rl:{vision}").env_overrides["inflow_source"] == "vision"
+    p = env.make_params(**ec.parse(f"rl:{vision}").env_overrides)
+    assert p.cfg.inflow_source == "vision"

@@ -33,6 +33,7 @@ TINY = PPOConfig(
     checkpoint_every=3,
     log_every=1,
     seed=3,
+    ff_prior=False,  # the toy task has no feed-forward
 )
 WALL = ("wall_s", "steps_per_s")
 
@@ -437,6 +438,7 @@ def test_cli_train_and_resume(tmp_path):
         "1",
         "--no-progress",
         "--no-tensorboard",
+        "--no-ff-prior",
     ]
     assert ppo.main(["--out", out, "--total-steps", "32", *flags]) == 0
     assert len(read_metrics(out)) == 2
@@ -462,6 +464,7 @@ def test_learns_toy_tracking():
         hidden_sizes=(32, 32),
         seed=0,
         log_every=10,
+        ff_prior=False,
     )
     result = ppo.train(cfg, env=toy_env, save=False, progress=False)
     params = toy_env.make_params(**cfg.env_kwargs)
@@ -479,7 +482,7 @@ from train import ppo
 from train.config import PPOConfig
 assert len(jax.devices()) == 2, jax.devices()
 cfg = PPOConfig(history=4, episode_s=16, num_envs=4, rollout_len=8, num_minibatches=2,
-                update_epochs=2, total_env_steps=4 * 32, hidden_sizes=(8, 8))
+                update_epochs=2, total_env_steps=4 * 32, hidden_sizes=(8, 8), ff_prior=False)
 r = ppo.train(cfg, env=toy_env, save=False, progress=False)
 assert ppo.trace_count(toy_env, cfg) == 1
 assert r.state.rollout.obs.sharding.spec == jax.sharding.PartitionSpec("lines")
