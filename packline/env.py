@@ -254,7 +254,10 @@ def reset(key: jax.Array, params: EnvParams) -> EnvState:
 
     The warm-up runs ``cfg.warmup_s`` of steady inflow at the scenario's mean rate
     over its first minute, with the box belt at the matched speed and the delay ring
-    filled with it; what entered then is tagged and left out of every metric.
+    filled with it; what entered then is tagged and left out of every metric. The
+    infeed starts full (the detections of the warm-up's first ``counter_lead_s``),
+    and in the warm-up's last ``counter_lead_s`` the counter counts the scenario's
+    first products.
     """
     cfg = params.cfg
     tk = ticks(params)
