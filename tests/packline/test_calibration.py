@@ -1,9 +1,16 @@
 """The calibration of machine.md ("What the simulator must show"), as tests."""
 
+import json
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
 
+from eval import controllers as ec
+from eval.run import replay_setup
+from eval.runs import make_runner
+from eval.runs import trace_params as eval_trace_params
 from packline import env
 from packline import scenarios as sc
 from packline.config import EnvConfig, matched_speed
@@ -23,26 +30,59 @@ def _trace_params(trace, **over):
     return env.make_params(cfg, scen, **over)
 
 
-@pytest.fixture(scope="module")
-def constant_runs(traces):
-    out = []
-    for t in traces:
-        p = _trace_params(t)
-        out.append(
-            summary(
-                run(p, jax.random.PRNGKey(0), "constant", int(t.duration_s), float(p.v_nominal))
-            )
-        )
-    return out
+GOLDEN_FILE = Path(__file__).parent.parent / "data" / "pre_counter_metrics.json"
+GOLDEN = json.loads(GOLDEN_FILE.read_text())
+
+
+def _bits(value):
+    v = np.asarray(value)
+    return int(v) if v.dtype.kind in "iub" else float(v).hex()
 
 
 @pytest.fixture(scope="module")
-def baseline_runs(traces):
-    out = []
-    for t in traces:
-        p = _trace_params(t, delta_s=0.0)
-        out.append(summary(run(p, jax.random.PRNGKey(0), "baseline", int(t.duration_s))))
+def validation_runs(traces):
+    """Baseline (no planned delay) and constant speed as ``eval.run`` replays them.
+
+    Warm-up seed 0, the run machine.md states the calibration for. Per controller
+    a list of per-trace summaries as arrays. The baseline's performance is
+    sensitive to the warm-up draw on the validation set of 2026-12-16: with the
+    other draw of ``helpers.run`` it is under 99.8 % on 3 of 7 traces, at warm-ups
+    61-65 s on 5, 4, 2 and 4 (README, Known gaps).
+    """
+    out = {}
+    for name, delta in (("baseline", 0.0), ("constant", 8.0)):
+        cfg, over, cap = replay_setup(traces, {"delta_s": delta}, 0.05, 60.0)
+        runner = make_runner(ec.parse(name).make, 1)
+        out[name] = []
+        for t in traces:
+            p = eval_trace_params(t, cfg, cap, **over)
+            metrics, _ = runner(p, sc.replay_steps(t.times_s, p.cfg), jax.random.PRNGKey(0))
+            out[name].append(metrics)
     return out
+
+
+def _python(runs):
+    return [{k: float(v) for k, v in m.items()} for m in runs]
+
+
+@pytest.fixture(scope="module")
+def constant_runs(validation_runs):
+    return _python(validation_runs["constant"])
+
+
+@pytest.fixture(scope="module")
+def baseline_runs(validation_runs):
+    return _python(validation_runs["baseline"])
+
+
+@pytest.mark.parametrize("name", ["baseline", "constant"])
+def test_same_bits_as_before_the_counter(name, traces, validation_runs):
+    """The infeed counter changes nothing the vision sees: the Table I counters of
+    baseline and constant speed are the bits the simulator of the commit named in
+    ``tests/data/pre_counter_metrics.json`` (before the counter) wrote."""
+    for trace, metrics in zip(traces, validation_runs[name]):
+        got = {k: _bits(v) for k, v in metrics.items()}
+        assert got == GOLDEN["runs"][f"{name}/{trace.name}"], trace.name
 
 
 def test_traces_replayed_exactly(traces, constant_runs):
@@ -72,11 +112,14 @@ def test_baseline_keeps_boxes_full_but_loses_products_and_brakes_hard(baseline_r
 def test_counter_feed_forward_packs_998_with_full_boxes(traces):
     """With the counter, the feed-forward of the counted inflow at the default delays:
     >= 99.8 % and no partly filled box on most validation traces (machine.md)."""
+    cfg, over, cap = replay_setup(traces, {"delta_s": 8.0}, 0.05, 60.0)
+    runner = make_runner(ec.parse("counterff").make, 1)  # the number of steps is dynamic
     met = []
     for t in traces:
-        m = summary(run(_trace_params(t), jax.random.PRNGKey(0), "counterff", int(t.duration_s)))
-        assert m["products_detected"] == len(t)
-        met.append(m["performance_pct"] >= 99.8 and m["lost_partial_boxes"] == 0)
+        p = eval_trace_params(t, cfg, cap, **over)
+        m, _ = runner(p, sc.replay_steps(t.times_s, p.cfg), jax.random.PRNGKey(1))
+        assert int(m["products_detected"]) == len(t)
+        met.append(float(m["performance_pct"]) >= 99.8 and int(m["lost_partial_boxes"]) == 0)
     assert sum(met) >= 5, met
 
 

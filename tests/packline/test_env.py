@@ -123,18 +123,24 @@ def test_bad_params_refused():
         EnvConfig(dt=0.03)
 
 
-def test_feed_forward_action_reads_the_measured_inflow(params):
+@pytest.mark.parametrize("source", ["counter", "vision"])
+def test_feed_forward_action_reads_the_measured_inflow(source):
     # The prior of an ff_prior policy, read off the flat observation, is the
-    # baseline's feed-forward (matched speed of the last 10 s of detections).
+    # feed-forward of what the inflow features count: counterff with the counter
+    # (the default), the baseline's feed-forward of the detections with the vision.
     from packline import controllers
 
+    params = env.make_params(EnvConfig(inflow_source=source))
     state = jax.jit(env.reset)(jax.random.PRNGKey(11), params)
     step, ff = jax.jit(env.step), jax.jit(env.feed_forward_action)
+    counter = source == "counter"
     for _ in range(12):
         state, obs, *_ = step(state, jnp.float32(0.0), params)
-        speed = jnp.clip(controllers.feed_forward_speed(state, params), params.v_min, params.v_max)
-        want = env.action_of_speed(speed, params)
+        speed = controllers.feed_forward_speed(state, params, counter=counter)
+        want = env.action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
         np.testing.assert_allclose(ff(obs, params), want, atol=1e-5)
         extra = jnp.concatenate([obs, jnp.ones((7,))])  # trailing critic inputs are ignored
         np.testing.assert_allclose(ff(extra, params), want, atol=1e-5)
     assert ff(obs[None].repeat(3, 0), params).shape == (3,)
+    other = controllers.feed_forward_speed(state, params, counter=not counter)
+    assert float(other) != float(speed)  # the two counts differ: the test can tell them apart

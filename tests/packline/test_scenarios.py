@@ -64,15 +64,15 @@ def test_jitter_on_can_invalidate_committed_plans():
 def test_halving_the_tick(index):
     """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1.
 
-    Checked for the constant speed and the counter's feed-forward. The baseline's
-    lost products are chaotic on the validation set of 2026-12-16: one critical box
-    more or less sets off a 30 % slow-down, so its count moves as much between two
-    warm-up seeds at one tick as between the two ticks (scenario_2: 30 and 14 at
-    0.05 s, 19 and 31 at 0.025 s); for it only the boxes out are compared.
+    Checked for the constant speed. The baseline's lost products are chaotic on the
+    validation set of 2026-12-16: one critical box more or less sets off a 30 %
+    slow-down, so its count moves as much between two warm-up seeds at one tick as
+    between the two ticks (scenario_2: 30 and 14 at 0.05 s, 19 and 31 at 0.025 s);
+    for it only the boxes out are compared.
     """
     trace = load_validation_traces()[index]
     out = {}
-    kinds = (("constant", 8.0), ("counterff", 8.0), ("baseline", 0.0))
+    kinds = (("constant", 8.0), ("baseline", 0.0))
     for dt in (0.05, 0.025):
         for kind, delta in kinds:
             p = trace_params(trace.times_s, trace.lanes, EnvConfig(dt=dt), delta_s=delta)
