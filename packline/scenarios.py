@@ -53,7 +53,7 @@ class InflowState:
     dips: jnp.ndarray  # float32 [2, E, 3] (centre s, width s, depth)
     stop_start: jnp.ndarray  # int32 [2, 2E] gap / stoppage start tick (huge: inactive)
     stop_end: jnp.ndarray  # int32 [2, 2E] gap / stoppage end tick
-    stop_catchup: jnp.ndarray  # bool [2, E] the slot is a stoppage (caught up), not a gap
+    stop_catchup: jnp.ndarray  # bool [2, 2E] the slot is a stoppage (caught up), not a gap
     warm_rate: jnp.ndarray  # float32 [2] steady warm-up rate, products/s
     infeed: jnp.ndarray  # int32 [2, Q] detection ticks of products on the infeed (ring)
     infeed_in: jnp.ndarray  # int32 [2] products counted so far, warm-up included

@@ -135,19 +135,9 @@ def test_a_detection_on_the_last_tick_is_replayed():
 
 def _randomised_detections(params, key, seconds: float):
     """Detection ticks per lane of one randomised episode, from the inflow alone."""
-    per = params.cfg.ticks_per_step  # the rate is re-evaluated at control instants, as in env
-
-    def body(state, tick):
-        state = jax.lax.cond(
-            tick % per == 0, lambda s: sc.update_rate(s, tick, params), lambda s: s, state
-        )
-        state, _, arrive = sc.arrivals(state, tick, jnp.int32(0), params)  # counter at the vision
-        return state, arrive
-
-    first = sc.draw(key, params)
-    ticks = jnp.arange(round(seconds / params.cfg.dt))
-    _, arrive = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(first)
-    return first, [np.nonzero(np.asarray(arrive[:, lane]))[0] for lane in (0, 1)]
+    times, lanes = sc.sample_trace(key, params, seconds)
+    ticks = np.rint(times / params.cfg.dt).astype(int)
+    return sc.draw(key, params), [ticks[lanes == lane] for lane in (0, 1)]
 
 
 def test_randomised_gaps_keep_the_drawn_rate_and_spread():
