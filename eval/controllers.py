@@ -31,7 +31,9 @@ class ControllerSpec:
             ``oracle``.
         make: builds ``act(state, params) -> action`` for given env params.
         delta_s: default planned delay (the baseline is part of the machine: 0).
-        env_overrides: env options the controller needs (a policy's training setup).
+        env_overrides: env options the controller needs (a policy's training setup,
+            a profile's delays).
+        steps: the longest run it can drive (a profile's rows from t = 0), or None.
     """
 
     name: str
@@ -39,6 +41,7 @@ class ControllerSpec:
     make: Callable
     delta_s: float
     env_overrides: dict
+    steps: int | None = None  # control steps from t = 0 it can run (a profile's rows)
 
 
 def shipped_policy_path() -> Path:
@@ -48,7 +51,7 @@ def shipped_policy_path() -> Path:
 
 def parse(spec: str) -> ControllerSpec:
     """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``,
-    ``rl[:PATH]``, or ``oracle[:LEAD_S[:FACTOR]]``.
+    ``rl[:PATH]``, ``oracle[:LEAD_S[:FACTOR]]`` or ``profile:FILE``.
 
     ``feedforward`` is the baseline's feed-forward without its slow-down, run with
     the planned delay: the vision's inflow (the paper's feature) alone.
@@ -56,10 +59,12 @@ def parse(spec: str) -> ControllerSpec:
     spec's inflow feature), run with the planned delay.
     ``feedforward:WINDOW_S`` counts only the newest WINDOW_S seconds of the line's
     detections (whole control steps, at most the 10-s inflow window).
+    ``profile:FILE`` replays a speed profile open-loop (``eval.run --log`` writes
+    one per trace; see :mod:`eval.runlog`), with the delays it was recorded with.
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
-            policy file.
+            policy or profile file.
     """
     kind, _, arg = spec.partition(":")
     if kind == "baseline" and not arg:
@@ -76,10 +81,12 @@ def parse(spec: str) -> ControllerSpec:
         return _rl(Path(arg) if arg else shipped_policy_path(), "rl" if not arg else None)
     if kind == "oracle":
         return _oracle(arg)
+    if kind == "profile":
+        return _profile(arg)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
         "feedforward[:WINDOW_S], counterff, "
-        "rl[:PATH] or oracle[:LEAD_S[:FACTOR]]"
+        "rl[:PATH], oracle[:LEAD_S[:FACTOR]] or profile:FILE"
     )
 
 
@@ -138,3 +145,25 @@ def _rl(path: Path, name: str | None = None) -> ControllerSpec:
     overrides = dict(policy.env_overrides)
     delta = float(overrides.get("delta_s", 8.0))
     return ControllerSpec(name or f"rl:{path}", "rl", make, delta, overrides)
+
+
+def _profile(arg: str) -> ControllerSpec:
+    from eval.runlog import read_profile
+
+    if not arg:
+        raise ValueError("profile needs a file: profile:FILE (a CSV as eval.run --log writes)")
+    prof = read_profile(arg)
+    values = jnp.asarray(prof.values)
+    last = values.shape[0] - 1
+
+    def make(params):
+        def act(state, p):
+            v = values[jnp.clip(state.step, 0, last)]
+            return env.action_of_speed(v, p) if prof.is_speed else v
+
+        return act
+
+    opts = prof.options
+    over = {k: float(opts[k]) for k in ("gamma_s",) if k in opts}
+    delta = float(opts.get("delta_s", 8.0))
+    return ControllerSpec(f"profile:{arg}", "profile", make, delta, over, steps=last + 1)

@@ -2,12 +2,16 @@
 
 Usage:
     python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | counterff
-                                     | rl[:PATH] | oracle[:LEAD[:FACTOR]]}
+                                     | rl[:PATH] | oracle[:LEAD[:FACTOR]] | profile:FILE}
         [--trace FILE ... | --suite {validation,stoppages}] [--gamma S] [--delta S] [--dt S]
-        [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--repeats N] [--no-obs-matching]
+        [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--log DIR] [--repeats N]
+        [--no-obs-matching]
 
 Without ``--trace`` the seven validation traces shipped with the package are run
 (``--suite stoppages``: the seven stress traces with one-lane stoppages).
+``--log DIR`` writes each trace's detections (warm-up included), speed profile and
+metrics (:mod:`eval.runlog`); ``--controller profile:DIR/NAME.profile.csv`` replays
+that profile open-loop and gives the same run.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from tqdm import tqdm
 from eval import controllers as ec
 from eval import tables
 from eval.runs import make_runner, run_trace, trace_params
+from packline import env
 from packline import scenarios as sc
 from packline import traces as tr
 from packline.config import EnvConfig
@@ -35,7 +40,8 @@ def parser() -> argparse.ArgumentParser:
         default="baseline",
         help="baseline | constant[:SPEED_M_PER_S] | feedforward[:WINDOW_S] | counterff | "
         "rl[:PATH] | oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
-        "FACTOR scales its speed) (default baseline)",
+        "FACTOR scales its speed) | profile:FILE (replay a speed profile open-loop, as --log "
+        "writes it) (default baseline)",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     add_suite_arg(p)
@@ -59,6 +65,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed runs per trace (median)")
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
     p.add_argument("--plot", metavar="DIR", help="write a speed/inflow PNG per scenario")
+    p.add_argument(
+        "--log",
+        metavar="DIR",
+        help="write each trace's detections, speed profile and metrics (NAME.detections.csv, "
+        "NAME.profile.csv, NAME.run.json; replay with --controller profile:FILE)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -117,6 +129,11 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
     traces = load_traces(args.trace, args.suite)
     cfg, over, capacity = replay_setup(traces, _overrides(args, spec), args.dt, args.warmup)
     log_len = max(sc.replay_steps(t.times_s, cfg) for t in traces)
+    if spec.steps is not None and spec.steps < log_len:
+        raise ValueError(
+            f"{spec.name} holds {spec.steps} control steps from t = 0; the longest trace "
+            f"needs {log_len}"
+        )
     runner = make_runner(spec.make, log_len)
     rows, logs = [], []
     bar = tqdm(traces, desc=spec.name, disable=args.no_progress, file=sys.stderr)
@@ -151,6 +168,16 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
     return rows, tables.summarise(rows), logs
 
 
+def write_logs(folder: Path, rows: list[dict], logs: list, args) -> None:
+    """The run log of every trace (:func:`eval.runlog.write_run_log`)."""
+    from eval.runlog import write_run_log
+
+    cfg = EnvConfig(dt=args.dt, warmup_s=args.warmup)
+    params = env.make_params(cfg)
+    for row, log in zip(rows, logs):
+        write_run_log(folder, row, log, params, lambda v: env.action_of_speed(v, params))
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
@@ -170,6 +197,8 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"scenarios": rows, "summary": summary}, indent=2))
+    if args.log:
+        write_logs(Path(args.log), rows, logs, args)
     if args.plot:
         from eval.plots import speed_plot
 

@@ -29,19 +29,29 @@ class RunResult:
 
 
 LOG_KEYS = ("command", "speed", "inflow0", "inflow1", "lost", "partial", "empty")
+# Per step too, for the run log (``eval.run --log``): the controller's raw action, the
+# command executing in [k, k + 1), the executed speed at k, the detections per tick.
+STEP_KEYS = ("action", "executing", "speed_at_k", "detections")
 
 
 def _episode(params, act, n_steps, key, log_len: int):
-    """Reset, then ``n_steps`` control steps (dynamic); log per step."""
-    state = env.reset(key, params)
-    logs = {k: jnp.zeros((log_len,), jnp.float32) for k in LOG_KEYS}
+    """Reset, then ``n_steps`` control steps (dynamic); log per step and the warm-up's."""
+    state, warm = env.reset_logged(key, params)
+    tps = params.cfg.ticks_per_step
+    logs = {k: jnp.zeros((log_len,), jnp.float32) for k in LOG_KEYS + STEP_KEYS[:-1]}
+    logs["detections"] = jnp.zeros((log_len, tps, 2), jnp.int32)
 
     def body(k, carry):
         state, logs = carry
-        action = act(state, params)
+        action = jnp.asarray(act(state, params), jnp.float32)
+        speed_at_k = state.v
         state, _, _, _, _, info = env.step(state, action, params)
         c = state.counters
         row = dict(
+            action=action,
+            executing=info["executing_speed"],
+            speed_at_k=speed_at_k,
+            detections=info["detections"],
             command=env.speed_of_action(jnp.clip(action, -1, 1), params),
             speed=state.v,
             inflow0=state.buckets[-1, 0].astype(jnp.float32),
@@ -50,10 +60,11 @@ def _episode(params, act, n_steps, key, log_len: int):
             partial=c.boxes_out[2, 0].astype(jnp.float32),
             empty=c.boxes_out[1, 0].astype(jnp.float32),
         )
-        logs = {n: logs[n].at[k].set(row[n]) for n in LOG_KEYS}
+        logs = {n: logs[n].at[k].set(row[n]) for n in logs}
         return state, logs
 
     state, logs = jax.lax.fori_loop(0, n_steps, body, (state, logs))
+    logs["warmup"] = warm
     return mt.summary(state.counters), logs
 
 
@@ -86,7 +97,9 @@ def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
     metrics = {k: to_python(v) for k, v in summary.items()}
     metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n
     metrics["replayed_s"] = n * params.cfg.control_s
+    warm = {k: np.asarray(v) for k, v in logs.pop("warmup").items()}
     log = {k: np.asarray(v)[:n] for k, v in logs.items()}
+    log["warmup"] = warm
     return RunResult(metrics, log)
 
 

@@ -25,7 +25,10 @@ from packline.reward import reward as penalty
 from packline.scheduler import plan
 from packline.timing import Ticks, ticks
 
-__all__ = ["EnvState", "make_params", "reset", "step", "observe", "obs_dim", "speed_of_action"]
+__all__ = [
+    "EnvState", "make_params", "reset", "reset_logged", "step", "observe", "obs_dim",
+    "speed_of_action",
+]  # fmt: skip
 
 
 @struct.dataclass
@@ -162,10 +165,12 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
         box_overflow=c.box_overflow + box_over.astype(jnp.int32),
     )
     arrived = arrived + arrive.astype(jnp.int32)
-    return (pool, rb, boxes, inflow, c, arrived, passed + counted.astype(jnp.int32)), None
+    carry = (pool, rb, boxes, inflow, c, arrived, passed + counted.astype(jnp.int32))
+    return carry, arrive.astype(jnp.int32)
 
 
-def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState:
+def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks):
+    """The ticks of one control step: (state, detections int32 [T, 2] per tick and lane)."""
     n = params.cfg.ticks_per_step
     step_tick = state.step * n
     carry = (
@@ -177,7 +182,7 @@ def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState
         jnp.zeros((2,), jnp.int32),
         jnp.zeros((2,), jnp.int32),
     )
-    carry, _ = jax.lax.scan(
+    carry, detections = jax.lax.scan(
         lambda cr, i: _tick(cr, i, table, step_tick, params, tk), carry, jnp.arange(n)
     )
     pool, rb, boxes, inflow, c, arrived, passed = carry
@@ -189,22 +194,26 @@ def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks) -> EnvState
         counters=c,
         buckets=jnp.concatenate([state.buckets[1:], arrived[None]], axis=0),
         counts=jnp.concatenate([state.counts[1:], passed[None]], axis=0),
-    )
+    ), detections
 
 
 def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
     """Commit ``speed`` (m/s) for k + d and run one control step.
 
     Returns:
-        (state, table): the state at k + 1 (observation history included) and the
-        committed travel table used (float32 [S*T+1] from instant k).
+        (state, table, log): the state at k + 1 (observation history included), the
+        committed travel table used (float32 [S*T+1] from instant k), and what the
+        step did: ``detections`` int32 [T, 2] (the vision's, per tick and lane),
+        ``executing`` float32 [] (the command executing in [k, k + 1)) and ``speed``
+        float32 [] (the executed speed at k).
     """
     cfg = params.cfg
     k = state.step
     commands = delays.commit(state.commands, k, tk.delay_steps, speed)
     targets = delays.targets(commands, k, k + tk.delay_steps, cfg.segments)
     table, v_next = belts.travel_table(state.travel, state.v, targets, params)
-    state = _run_ticks(state.replace(commands=commands), table, params, tk)
+    log = dict(executing=targets[0], speed=state.v)
+    state, log["detections"] = _run_ticks(state.replace(commands=commands), table, params, tk)
     counters = mt.add_accel(state.counters, v_next, state.v, k >= 0, params.a_max, cfg.control_s)
     state = state.replace(
         step=k + 1,
@@ -231,7 +240,7 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
         state.step * cfg.ticks_per_step,
         params,
     )
-    return state.replace(history=ob.push(state.history, fr)), table
+    return state.replace(history=ob.push(state.history, fr)), table, log
 
 
 def inflow_buckets(state: EnvState, params: EnvParams) -> jnp.ndarray:
@@ -250,6 +259,11 @@ def warm_speed(inflow: sc.InflowState, params: EnvParams) -> jnp.ndarray:
 
 
 def reset(key: jax.Array, params: EnvParams) -> EnvState:
+    """A warm line at t = 0: :func:`reset_logged` without its log."""
+    return reset_logged(key, params)[0]
+
+
+def reset_logged(key: jax.Array, params: EnvParams):
     """A warm line at t = 0: a new scenario drawn from ``key``, after the warm-up.
 
     The warm-up runs ``cfg.warmup_s`` of steady inflow at the scenario's mean rate
@@ -258,6 +272,10 @@ def reset(key: jax.Array, params: EnvParams) -> EnvState:
     infeed starts full (the detections of the warm-up's first ``counter_lead_s``),
     and in the warm-up's last ``counter_lead_s`` the counter counts the scenario's
     first products.
+
+    Returns:
+        (state, log): the line at t = 0 and the warm-up's steps as :func:`advance`
+        logs them, each leaf with a leading axis of ``cfg.warmup_steps``.
     """
     cfg = params.cfg
     tk = ticks(params)
@@ -281,10 +299,12 @@ def reset(key: jax.Array, params: EnvParams) -> EnvState:
         history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
         counters=mt.init().replace(counted=counted),
     )
-    state, _ = jax.lax.scan(
-        lambda s, _: (advance(s, v0, params, tk)[0], None), state, None, length=cfg.warmup_steps
-    )
-    return state
+
+    def warm_step(s, _):
+        s, _, log = advance(s, v0, params, tk)
+        return s, log
+
+    return jax.lax.scan(warm_step, state, None, length=cfg.warmup_steps)
 
 
 def step(state: EnvState, action, params: EnvParams):
@@ -308,7 +328,7 @@ def step(state: EnvState, action, params: EnvParams):
         actions_nonfinite=state.counters.actions_nonfinite + (~finite).astype(jnp.int32),
     )
     before = c0
-    state, _ = advance(state.replace(counters=c0), speed, params, tk)
+    state, _, log = advance(state.replace(counters=c0), speed, params, tk)
     c = state.counters
     lost = jnp.sum(mt.lost(c) - mt.lost(before))
     empty = jnp.sum(c.boxes_out[1] - before.boxes_out[1])
@@ -323,6 +343,8 @@ def step(state: EnvState, action, params: EnvParams):
         packed_products=jnp.sum(c.packed - before.packed),
         performance_pct=mt.summary(c)["performance_pct"],
         episode_step=state.step,
+        detections=log["detections"],  # int32 [T, 2]: the vision's, per tick and lane
+        executing_speed=log["executing"],  # float32 []: the command executing in [k, k+1)
     )
     return state, observe(state, params), r, jnp.bool_(False), truncated, info
 
