@@ -1,0 +1,183 @@
+"""The SimPy reference model: hand-built cases with known outcomes, and the cross-check
+against the JAX simulator on a short replayed trace."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import simpy
+
+import packline
+from eval import run as er
+from eval import simpy_line as sl
+
+W = 60  # warm-up steps of the hand-built logs
+VALIDATION = Path(packline.__file__).parent / "data" / "validation"
+MATCHED = 2 * 127.5 / 60 / 12 * 0.40  # m/s, the nominal matched speed
+
+
+def _profile(path, commands, d=9, a=0.5):
+    """A profile of commands chosen at k = -W .. n-1 (executing at k + d, the drive ramp)."""
+    cmd = [float(c) for c in commands]
+    execs = [cmd[max(i - d, 0)] for i in range(len(cmd))]
+    v, rows = cmd[0], []
+    for i, (c, e) in enumerate(zip(cmd, execs)):
+        rows.append(f"{i - W},{i - W},0,{c!r},{e!r},{v!r}")
+        v = v + float(np.clip(e - v, -a, a))
+    path.write_text(
+        "step,time_s,action,command_m_per_s,executing_m_per_s,speed_m_per_s\n"
+        + "\n".join(rows)
+        + "\n"
+    )
+    return path
+
+
+def _detections(path, times_lanes, dt=0.05):
+    rows = sorted((round(t / dt), lane) for t, lane in times_lanes)
+    path.write_text("time_s,lane\n" + "".join(f"{k * dt:.6f},{ln}\n" for k, ln in rows))
+    return path
+
+
+def _steady(rate_per_min, t0, t1, seed=0, jitter=0.03):
+    """Both lanes' detections in [t0, t1) at a steady rate with a few % of jitter."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for lane in (0, 1):
+        t = t0 + rng.uniform(0.0, 0.4)
+        while t < t1:
+            out.append((t, lane))
+            t += 60.0 / rate_per_min * (1.0 + rng.uniform(-jitter, jitter))
+    return out
+
+
+def _balanced(res):
+    return (
+        res["conservation_ok"]
+        and res["products_detected"]
+        == res["products_packed"] + res["products_lost"] + res["products_in_machine"]
+        and res["boxes_entered"] == res["boxes_out"] + res["boxes_in_machine"]
+        and res["places_invalidated"] == res["products_replanned"] + res["products_rejected"]
+    )
+
+
+@pytest.mark.parametrize("rate", [120.0, 135.0])
+def test_steady_inflow_at_the_matched_speed_loses_no_box(tmp_path, rate):
+    det = _detections(tmp_path / "s.detections.csv", _steady(rate, -W, 300.0))
+    speed = 0.998 * 2 * rate / 60 / 12 * 0.40
+    prof = _profile(tmp_path / "s.profile.csv", [speed] * (W + 300))
+    res = sl.simulate(det, prof)
+    assert res["lost_empty_boxes"] == 0 and res["lost_partial_boxes"] == 0
+    assert res["full_boxes_out"] == res["boxes_out"] > 80
+    assert res["performance_pct"] >= 99.5
+    assert res["places_invalidated"] == 0  # constant speed: every plan is exact
+    assert _balanced(res)
+
+
+def test_a_stopped_belt_loses_every_product_and_lets_no_box_out(tmp_path):
+    det = _detections(tmp_path / "s.detections.csv", _steady(127.5, -W, 99.0))
+    prof = _profile(tmp_path / "s.profile.csv", [0.0] * (W + 100))
+    res = sl.simulate(det, prof)
+    late = sum(1 for t, _ in sl.read_detections(det) if t >= 100.0 - 13.0)
+    assert res["products_packed"] == 0 and res["boxes_out"] == 0 and res["boxes_entered"] == 0
+    assert res["products_in_machine"] == late  # detected in the last 13 s: not at checkout yet
+    assert res["products_lost"] == res["products_lost_unpicked"] == res["products_detected"] - late
+    assert _balanced(res)
+
+
+def test_one_product_fills_one_slot_of_one_box(tmp_path):
+    det = _detections(tmp_path / "s.detections.csv", [(20.0, 0)])
+    prof = _profile(tmp_path / "s.profile.csv", [MATCHED] * (W + 100))
+    res = sl.simulate(det, prof)
+    assert res["products_packed"] == 1 and res["products_lost"] == 0
+    # R1 places it at 24.85 s in a box that entered after t = 0; 36.7 s to checkout
+    assert res["lost_partial_boxes"] == 1
+    assert res["full_boxes_out"] == 0 and res["lost_empty_boxes"] == res["boxes_out"] - 1
+
+
+def test_speed_changes_without_planned_delay_invalidate_places_and_conserve(tmp_path):
+    rng = np.random.default_rng(1)
+    cmds = [MATCHED] * W + list(rng.choice([0.04, MATCHED, 0.25], size=200))
+    det = _detections(tmp_path / "s.detections.csv", _steady(127.5, -W, 200.0, seed=1))
+    prof = _profile(tmp_path / "s.profile.csv", cmds, d=1)
+    res = sl.simulate(det, prof, dict(delta_s=0.0))
+    assert res["places_invalidated"] > 0 and res["products_replanned"] > 0
+    assert res["lost_partial_boxes"] + res["lost_empty_boxes"] > 0
+    assert _balanced(res)
+    assert sl.ms_per_sim_s(det, prof, repeats=1, params=dict(delta_s=0.0)) > 0.0
+
+
+def test_a_profile_with_another_delay_is_refused(tmp_path):
+    det = _detections(tmp_path / "s.detections.csv", [(0.0, 0)])
+    cmds = [MATCHED] * W + [0.1, 0.2] * 10
+    prof = _profile(tmp_path / "s.profile.csv", cmds, d=1)
+    with pytest.raises(ValueError, match="delay"):
+        sl.simulate(det, prof)  # the default gamma + delta is 9 steps
+    with pytest.raises(ValueError, match="unknown machine parameter"):
+        sl.simulate(det, prof, dict(delta_s=0.0, speed=1.0))
+
+
+def test_cli_refuses_a_folder_without_run_logs(tmp_path, capsys):
+    assert sl.main([str(tmp_path), "--no-progress"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+@pytest.fixture(scope="module")
+def short_logs(tmp_path_factory):
+    """eval.run --log for the baseline and counterff on the first 90 s of scenario_1."""
+    root = tmp_path_factory.mktemp("simpy")
+    lines = (VALIDATION / "scenario_1.csv").read_text().splitlines()
+    keep = [ln for ln in lines[1:] if float(ln.split(",")[0]) < 90.0]
+    trace = root / "short.csv"
+    trace.write_text("\n".join([lines[0], *keep]) + "\n")
+    for ctrl in ("baseline", "counterff"):
+        argv = ["--controller", ctrl, "--trace", str(trace), "--log", str(root / ctrl)]
+        assert er.main([*argv, "--no-progress", "--repeats", "0"]) == 0
+    return root
+
+
+@pytest.mark.parametrize("controller", ["baseline", "counterff"])
+def test_cross_check_agrees_with_the_jax_simulator(short_logs, controller):
+    (row,) = sl.cross_check(short_logs / controller)
+    assert row["jax"]["products_packed"] > 300
+    assert row["passed"], sl.format_check(row)
+    assert row["simpy"]["conservation_ok"]
+
+
+def test_cli_exits_1_when_a_trace_is_out_of_tolerance(short_logs, tmp_path, capsys):
+    for f in (short_logs / "baseline").iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    meta = tmp_path / "short.run.json"
+    row = json.loads(meta.read_text())
+    row["products_packed"] = int(row["products_packed"] * 1.05) + 1
+    meta.write_text(json.dumps(row))
+    assert sl.main([str(tmp_path), "--no-progress", "--json", str(tmp_path / "x.json")]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL (products_packed)" in out and "0 of 1 traces" in out
+    assert json.loads((tmp_path / "x.json").read_text())[0]["passed"] is False
+
+
+@pytest.mark.parametrize("rule, bumped", [("cycle", 1), ("pick", 0)])
+def test_a_hold_past_the_next_cycle_start_voids_that_cycle(rule, bumped):
+    m = sl.machine_of(dict(hold_blocks=rule))
+    belt = sl.belt_of([(k, MATCHED, MATCHED, MATCHED) for k in range(-1, 20)], m)
+    env = simpy.Environment()
+    line = sl.Line(env, m, belt)
+    box = sl.Box(0, 0.0)
+    line.boxes.append(box)
+    robot, a, b = line.robots[0], sl.Product(0, 0.0, 0), sl.Product(1, 0.65, 0)
+    line.products += [a, b]
+    first = sl.Booking(robot, a, box, 4.5, 4.85, m)  # R1, back to back
+    second = sl.Booking(robot, b, box, 5.15, 5.5, m)
+    for bk in (first, second):
+        box.reserved[0][bk.product.pid] = bk.place
+        robot.bookings.append(bk)
+        bk.product.state = "booked"
+    second.process = env.process(sl.robot_cycle(env, line, second))
+    env.run(until=4.85)
+    first.place = 4.95  # re-planned 0.1 s past the planned place: after the next start
+    line.bump(robot, first)
+    env.run(until=5.2)
+    assert line.count["bumped"][0] == bumped
+    assert (second in robot.bookings) == (bumped == 0)
+    assert b.state == ("held" if bumped == 0 else "booked")  # bumped: re-planned elsewhere
