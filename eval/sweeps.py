@@ -1,9 +1,13 @@
 """Sweep machine parameters: every grid point on every trace, vmapped in one compiled run.
 
 Usage:
-    python -m eval.sweeps --controller CONTROLLER --set NAME=V1,V2,... [--set ...]
-        [--trace FILE ...] [--dt S] [--seed N] [--warmup S] [--chunk LINES] [--by-folder]
-        [--json OUT] [--plot PNG] [--no-progress]
+    python -m eval.sweeps --controller CONTROLLER [CONTROLLER ...] [--set NAME=V1,V2,... ...]
+        [--trace FILE ... | --suite S] [--dt S] [--seed N] [--warmup S] [--chunk LINES]
+        [--by-folder] [--json OUT] [--plot PNG] [--no-progress]
+
+Several controllers run on the same traces and grid in one command, and print one
+table with a column block per controller (each compiles once). Without ``--set``
+the table has a line per trace (the machine as it is) and a total.
 
 Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
 ``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`) or the
@@ -185,6 +189,9 @@ def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dic
             group.append(len(lines))
             lines.append((params, sc.replay_steps(trace.times_s, params.cfg)))
             meta.append((point, trace, float(params.a_max)))
+    longest = max(n for _, n in lines)
+    if spec.steps is not None and spec.steps < longest:
+        raise ValueError(f"{spec.name} holds {spec.steps} control steps; a line needs {longest}")
     sweeper = make_sweeper(spec.make)
     metrics: list = [None] * len(lines)
     for members in groups.values():
@@ -196,7 +203,7 @@ def sweep(spec: ec.ControllerSpec, traces, points: list[dict], args) -> list[dic
     for (point, trace, a_max), m in zip(meta, metrics):
         if m["products_detected"] != len(trace):
             raise SystemExit(f"internal error: {trace.name} replayed {m['products_detected']}")
-        row = dict(point, name=trace.name, folder=_folder(trace), **m)
+        row = dict(point, controller=spec.name, name=trace.name, folder=_folder(trace), **m)
         row.update(tables.constraint_checks(row, a_max))
         rows.append(row)
     return rows
@@ -286,21 +293,69 @@ def format_sweep(
     return "\n".join([title, *tables.aligned(head, lines)])
 
 
-def sweep_plot(summaries: list[dict], name: str, title: str, path: Path) -> Path:
-    """Lost products and partly filled boxes against one swept parameter (PNG)."""
+def format_blocks(
+    blocks: dict[str, list[dict]], names: list[str], title: str, totals: dict | None = None
+) -> str:
+    """One line per grid point (or trace) and a column block per controller.
+
+    Args:
+        blocks: controller name -> its summaries (:func:`point_summaries`), all of
+            the same points in the same order.
+        names: the columns that name a point (swept parameters, folder or trace).
+        title: first line.
+        totals: controller name -> a summary of all its rows, for a last line.
+
+    Returns:
+        The title, a line naming each block over its columns, the header and the
+        lines; blocks are set apart by ``|``.
+    """
+    labels = [label for _, label in SUMMARY_COLUMNS]
+    head = list(names)
+    for _ in blocks:
+        head += ["|", *labels]
+    key = lambda v: v if isinstance(v, str) else f"{v:g}"  # noqa: E731
+    first = next(iter(blocks.values()))
+    lines = []
+    for i, s in enumerate(first):
+        lines.append([key(s[k]) for k in names])
+        for summaries in blocks.values():
+            lines[-1] += ["|", *_cells(summaries[i])]
+    if totals is not None:
+        lines.append(["all", *[""] * (len(names) - 1)])
+        for name in blocks:
+            lines[-1] += ["|", *_cells(totals[name])]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    over, col = "", len(names)
+    for name in blocks:  # each name starts right after its block's "|"
+        start = sum(widths[:col]) + 2 * col + 3
+        over = over.ljust(start) + name
+        col += 1 + len(labels)
+    return "\n".join([title, over, *tables.aligned(head, lines)])
+
+
+def sweep_plot(blocks: dict[str, list[dict]], name: str, title: str, path: Path) -> Path:
+    """Lost products and partly filled boxes of each controller against one swept
+    parameter (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = [s[name] for s in summaries]  # folder names (--by-folder) plot as categories
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(x, [s["products_lost"] for s in summaries], "o-", label="lost products")
-    ax.plot(x, [s["lost_partial_boxes"] for s in summaries], "s--", label="partly filled boxes")
+    for ctrl, summaries in blocks.items():
+        x = [s[name] for s in summaries]  # folder names (--by-folder) plot as categories
+        pre = f"{ctrl}: " if len(blocks) > 1 else ""
+        ax.plot(x, [s["products_lost"] for s in summaries], "o-", label=f"{pre}lost products")
+        ax.plot(
+            x,
+            [s["lost_partial_boxes"] for s in summaries],
+            "s--",
+            label=f"{pre}partly filled boxes",
+        )
     ax.set_xlabel(name)
-    ax.set_ylabel(f"total over {summaries[0]['traces']} traces")
+    ax.set_ylabel(f"total over {next(iter(blocks.values()))[0]['traces']} traces")
     ax.set_title(title, fontsize=9)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -310,13 +365,20 @@ def sweep_plot(summaries: list[dict], name: str, title: str, path: Path) -> Path
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m eval.sweeps", description=__doc__.split("\n")[0])
-    p.add_argument("--controller", default="baseline", help="as eval.run (default baseline)")
+    p.add_argument(
+        "--controller",
+        nargs="+",
+        default=["baseline"],
+        metavar="CONTROLLER",
+        help="one or more, as eval.run takes them, e.g. rl baseline counterff; each is run on "
+        "the same traces and grid and gets a column block (default baseline)",
+    )
     p.add_argument(
         "--set",
         action="append",
-        required=True,
         metavar="NAME=V1,V2,...",
-        help="a machine parameter and its values (repeat for a grid), e.g. delta_s=0,2,4,8",
+        help="a machine parameter and its values (repeat for a grid), e.g. delta_s=0,2,4,8; "
+        "without it, one line per trace of the machine as it is",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     add_suite_arg(p)
@@ -342,48 +404,90 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _grid_of(args) -> tuple[list, list[dict]]:
+    """The checked ``--set`` values and their grid (one empty point without ``--set``)."""
+    if args.chunk < 1:
+        raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
+    sets = [parse_set(s) for s in args.set or []]
+    swept_warmup = any(n == "warmup_s" for n, _ in sets)
+    if swept_warmup and args.warmup is not None:
+        raise ValueError("give the warm-up by --warmup or by --set warmup_s, not both")
+    if args.warmup is None:
+        args.warmup = EnvConfig.warmup_s
+    if args.by_folder and args.plot and not box_phases(sets):
+        raise ValueError(
+            "--plot with --by-folder draws a box-phase sweep only (--set warmup_s=...)"
+        )
+    if args.plot and not sets:
+        raise ValueError("--plot draws against the first --set: give one")
+    return sets, grid(sets)
+
+
+def _specs(names: list[str]) -> list[ec.ControllerSpec]:
+    specs = [ec.parse(c) for c in names]
+    labels = [s.name for s in specs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--controller names a controller twice: {labels}")
+    return specs
+
+
+def _view(rows: list[dict], sets: list, points: list[dict], args):
+    """The columns and points of the table's lines, and whether a total line is due."""
+    names = [n for n, _ in sets]
+    if not sets:  # the machine as it is: a line per trace (or folder) and the total
+        key = "folder" if args.by_folder else "name"
+        return [key], [{key: v} for v in dict.fromkeys(r[key] for r in rows)], True
+    phases = box_phases(sets)
+    if args.by_folder:
+        names, points = by_folder(rows, names, points, phases)
+    return names, points, phases
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
-        if args.chunk < 1:
-            raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
-        sets = [parse_set(s) for s in args.set]
-        points = grid(sets)
-        swept_warmup = any(n == "warmup_s" for n, _ in sets)
-        if swept_warmup and args.warmup is not None:
-            raise ValueError("give the warm-up by --warmup or by --set warmup_s, not both")
-        if args.warmup is None:
-            args.warmup = EnvConfig.warmup_s
-        if args.by_folder and args.plot and not box_phases(sets):
-            raise ValueError(
-                "--plot with --by-folder draws a box-phase sweep only (--set warmup_s=...)"
-            )
-        spec = ec.parse(args.controller)
-        rows = sweep(spec, load_traces(args.trace, args.suite), points, args)
+        sets, points = _grid_of(args)
+        specs = _specs(args.controller)
+        traces = load_traces(args.trace, args.suite)
+        rows = {s.name: sweep(s, traces, points, args) for s in specs}
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    names = [n for n, _ in sets]
-    warm = "swept" if swept_warmup else f"{args.warmup:g} s"
-    title = f"{spec.name}  dt={args.dt:g} s  seed={args.seed}  warm-up={warm}"
-    title += f"  ({len(rows)} lines)"
-    # One machine over box phases (several warm-ups, every other --set one value):
-    # add them up (the empty point matches every row).
-    phases = box_phases(sets)
-    total = point_summaries(rows, [{}])[0] if phases else None
-    if args.by_folder:
-        names, points = by_folder(rows, names, points, phases)
-    summaries = point_summaries(rows, points)
-    print(format_sweep(summaries, names, title, total))
+    every = [r for rs in rows.values() for r in rs]
+    names, view, with_total = _view(every, sets, points, args)
+    # A box-phase sweep or a sweep without --set adds its lines up (the empty point
+    # matches every row).
+    blocks = {n: point_summaries(rs, view) for n, rs in rows.items()}
+    totals = {n: point_summaries(rs, [{}])[0] for n, rs in rows.items()} if with_total else None
+    warm = "swept" if any(n == "warmup_s" for n, _ in sets) else f"{args.warmup:g} s"
+    title = f"{' | '.join(rows)}  dt={args.dt:g} s  seed={args.seed}  warm-up={warm}"
+    title += f"  ({len(next(iter(rows.values())))} lines each)" if len(rows) > 1 else ""
+    title += f"  ({len(every)} lines)" if len(rows) == 1 else ""
+    if len(rows) == 1:
+        name = next(iter(rows))
+        print(format_sweep(blocks[name], names, title, totals and totals[name]))
+    else:
+        print(format_blocks(blocks, names, title, totals))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        doc = {"rows": rows, "points": summaries}
-        if total is not None:
-            doc["total"] = total
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+        write_json(Path(args.json), every, blocks, totals)
     if args.plot:
-        sweep_plot(summaries, names[0], title, Path(args.plot))
+        sweep_plot(blocks, names[0], title, Path(args.plot))
     return 0
+
+
+def write_json(path: Path, rows: list[dict], blocks: dict, totals: dict | None) -> None:
+    """``{controllers, rows, points[, total, totals]}``; each point names its controller.
+
+    ``total`` (one controller's) is kept for a single controller, as before.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    points = [dict(s, controller=n) for n, ss in blocks.items() for s in ss]
+    doc = {"controllers": list(blocks), "rows": rows, "points": points}
+    if totals is not None:
+        doc["totals"] = [dict(t, controller=n) for n, t in totals.items()]
+        if len(totals) == 1:
+            doc["total"] = next(iter(totals.values()))
+    path.write_text(json.dumps(doc, indent=2))
 
 
 if __name__ == "__main__":

@@ -207,3 +207,29 @@ def test_box_phases_is_several_warmups_and_nothing_else_swept():
     assert not es.box_phases([("warmup_s", [60.0]), ("delta_s", [0.0])])
     assert not es.box_phases([("warmup_s", [60.0, 61.0]), ("delta_s", [0.0, 8.0])])
     assert not es.box_phases([("delta_s", [0.0, 8.0])])
+
+
+def test_several_controllers_in_one_sweep_equal_each_swept_alone(tmp_path, capsys):
+    traces = _traces(tmp_path)
+    paths = [str(tmp_path / f"{t.name}.csv") for t in traces]
+    out = tmp_path / "multi.json"
+    argv = ["--controller", "constant", "feedforward", "--trace", *paths, "--no-progress"]
+    assert es.main([*argv, "--set", "delta_s=0,8", "--json", str(out)]) == 0
+    text = capsys.readouterr().out.splitlines()
+    assert "constant" in text[1] and "feedforward" in text[1]  # a block per controller
+    assert text[2].count("all met") == 2 and len(text) == 3 + 2  # header, 2 grid points
+    doc = json.loads(out.read_text())
+    assert doc["controllers"] == ["constant", "feedforward"] and len(doc["rows"]) == 8
+    alone = es.sweep(ec.parse("constant"), traces, es.grid([es.parse_set("delta_s=0,8")]), _args())
+    mine = [r for r in doc["rows"] if r["controller"] == "constant"]
+    ints = [k for k, v in alone[0].items() if isinstance(v, int) and not isinstance(v, bool)]
+    assert len(ints) > 10
+    for a, b in zip(alone, mine):
+        assert {k: a[k] for k in ints} == {k: b[k] for k in ints}, a["name"]
+    ff = [r for r in doc["rows"] if r["controller"] == "feedforward"]
+    assert [r["products_lost"] for r in ff] != [r["products_lost"] for r in mine] or [
+        r["lost_partial_boxes"] for r in ff
+    ] != [r["lost_partial_boxes"] for r in mine]  # the blocks are not one controller twice
+    # Without --set: a line per trace and the total, for each controller.
+    assert es.main([*argv, "--controller", "constant", "constant"]) == 2
+    assert "twice" in capsys.readouterr().err
