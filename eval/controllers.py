@@ -42,6 +42,7 @@ class ControllerSpec:
     delta_s: float
     env_overrides: dict
     steps: int | None = None  # control steps from t = 0 it can run (a profile's rows)
+    search: object = None  # a searched bound's (SearchConfig, seed specs); make takes inputs
 
 
 def shipped_policy_path() -> Path:
@@ -61,6 +62,8 @@ def parse(spec: str) -> ControllerSpec:
     detections (whole control steps, at most the 10-s inflow window).
     ``profile:FILE`` replays a speed profile open-loop (``eval.run --log`` writes
     one per trace; see :mod:`eval.runlog`), with the delays it was recorded with.
+    ``bound[:GENERATIONS[:POPULATION]]`` is the searched bound of each trace
+    (:mod:`eval.bound`), with the shipped policy's delays.
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
@@ -83,10 +86,12 @@ def parse(spec: str) -> ControllerSpec:
         return _oracle(arg)
     if kind == "profile":
         return _profile(arg)
+    if kind == "bound":
+        return _bound(arg)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
         "feedforward[:WINDOW_S], counterff, "
-        "rl[:PATH], oracle[:LEAD_S[:FACTOR]] or profile:FILE"
+        "rl[:PATH], oracle[:LEAD_S[:FACTOR]], profile:FILE or bound[:GENERATIONS[:POPULATION]]"
     )
 
 
@@ -167,3 +172,26 @@ def _profile(arg: str) -> ControllerSpec:
     over = {k: float(opts[k]) for k in ("gamma_s",) if k in opts}
     delta = float(opts.get("delta_s", 8.0))
     return ControllerSpec(f"profile:{arg}", "profile", make, delta, over, steps=last + 1)
+
+
+def _bound(arg: str) -> ControllerSpec:
+    from eval.bound import DEFAULT_SEEDS, SearchConfig
+
+    gens_arg, _, pop_arg = arg.partition(":")
+    gens = int(_number(gens_arg, SearchConfig.generations, 0, 200, "bound generations"))
+    pop = int(_number(pop_arg, SearchConfig.population, 8, 1024, "bound population"))
+    cfg = SearchConfig(generations=gens, population=pop, elites=max(2, pop // 8))
+    seeds = [parse(s) for s in DEFAULT_SEEDS]
+    shipped = parse("rl")  # the bound runs with the shipped policy's delays
+    over = {k: v for k, v in shipped.env_overrides.items() if k == "gamma_s"}
+
+    def make(params, actions):
+        last = actions.shape[0] - 1
+
+        def act(state, p):
+            return actions[jnp.clip(state.step, 0, last)]
+
+        return act
+
+    name = "bound" + (f":{arg}" if arg else "")
+    return ControllerSpec(name, "bound", make, shipped.delta_s, over, search=(cfg, seeds))

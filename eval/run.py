@@ -2,7 +2,8 @@
 
 Usage:
     python -m eval.run --controller {baseline | constant[:SPEED] | feedforward[:WINDOW] | counterff
-                                     | rl[:PATH] | oracle[:LEAD[:FACTOR]] | profile:FILE}
+                                     | rl[:PATH] | oracle[:LEAD[:FACTOR]] | profile:FILE
+                                     | bound[:GENERATIONS[:POPULATION]]}
         [--trace FILE ... | --suite {validation,stoppages}] [--gamma S] [--delta S] [--dt S]
         [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--log DIR] [--repeats N]
         [--no-obs-matching]
@@ -21,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from eval import controllers as ec
@@ -41,7 +43,9 @@ def parser() -> argparse.ArgumentParser:
         help="baseline | constant[:SPEED_M_PER_S] | feedforward[:WINDOW_S] | counterff | "
         "rl[:PATH] | oracle[:LEAD_S[:FACTOR]] (a clairvoyant reference that reads the trace ahead; "
         "FACTOR scales its speed) | profile:FILE (replay a speed profile open-loop, as --log "
-        "writes it) (default baseline)",
+        "writes it) | bound[:GENERATIONS[:POPULATION]] (the best profile a search finds on each "
+        "trace, the whole trace known, starting from rl, counterff and oracle:6:1) "
+        "(default baseline)",
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     add_suite_arg(p)
@@ -134,7 +138,8 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             f"{spec.name} holds {spec.steps} control steps from t = 0; the longest trace "
             f"needs {log_len}"
         )
-    runner = make_runner(spec.make, log_len)
+    runner = make_runner(spec.make, log_len, takes_inputs=spec.search is not None)
+    bound = _Bound(spec, traces, log_len, args) if spec.search is not None else None
     rows, logs = [], []
     bar = tqdm(traces, desc=spec.name, disable=args.no_progress, file=sys.stderr)
     for trace in bar:
@@ -143,7 +148,9 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             params = trace_params(trace, cfg, capacity, **over)
         except (TraceTickError, ValueError) as err:
             raise SystemExit(f"error: {err}") from None
-        res = run_trace(runner, params, trace, args.seed, args.repeats)
+        extra = bound.search(trace, params, log_len) if bound else {}
+        inputs = extra.pop("inputs", None)
+        res = run_trace(runner, params, trace, args.seed, args.repeats, inputs)
         row = dict(
             name=trace.name,
             controller=spec.name,
@@ -156,6 +163,7 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
             warmup_s=args.warmup,
             duration_s=trace.duration_s,
             **res.metrics,
+            **extra,
         )
         row.update(tables.constraint_checks(row, float(params.a_max)))
         if row["products_detected"] != len(trace):
@@ -166,6 +174,33 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
         rows.append(row)
         logs.append(res.log)
     return rows, tables.summarise(rows), logs
+
+
+class _Bound:
+    """The searched bound's per-trace search (:mod:`eval.bound`), seeds compiled once."""
+
+    def __init__(self, spec: ec.ControllerSpec, traces, log_len: int, args):
+        from eval.bound import Searcher
+
+        search_cfg, seeds = spec.search
+        self.seed = args.seed
+        self.setups = [
+            replay_setup(traces, _overrides(args, s), args.dt, args.warmup) for s in seeds
+        ]
+        self.searcher = Searcher(seeds, log_len, search_cfg, progress=not args.no_progress)
+
+    def search(self, trace, params, log_len: int) -> dict:
+        """The best profile's actions (padded to ``log_len``) and what the row reports."""
+        seed_params = [trace_params(trace, c, cap, **o) for c, o, cap in self.setups]
+        actions, _, history = self.searcher(trace, params, seed_params, self.seed)
+        padded = np.full((log_len,), actions[-1], np.float32)
+        padded[: actions.size] = actions
+        return dict(
+            inputs=padded,
+            bound_start=history[0]["start"],
+            bound_start_key=list(history[0]["key"]),
+            bound_generations=len(history) - 1,
+        )
 
 
 def write_logs(folder: Path, rows: list[dict], logs: list, args) -> None:

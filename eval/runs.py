@@ -68,12 +68,18 @@ def _episode(params, act, n_steps, key, log_len: int):
     return mt.summary(state.counters), logs
 
 
-def make_runner(act_factory, log_len: int):
-    """A jitted ``run(params, n_steps, key) -> (summary, logs)`` for one controller."""
+def make_runner(act_factory, log_len: int, takes_inputs: bool = False):
+    """A jitted ``run(params, n_steps, key[, inputs]) -> (summary, logs)`` for one controller.
+
+    With ``takes_inputs`` the controller is ``act_factory(params, inputs)``: inputs
+    (e.g. a profile's actions, float32 [log_len]) are an argument, so one compiled
+    runner serves every trace.
+    """
 
     @jax.jit
-    def run(params, n_steps, key):
-        return _episode(params, act_factory(params), n_steps, key, log_len)
+    def run(params, n_steps, key, inputs=None):
+        act = act_factory(params, inputs) if takes_inputs else act_factory(params)
+        return _episode(params, act, n_steps, key, log_len)
 
     return run
 
@@ -84,14 +90,15 @@ def trace_params(trace, cfg: EnvConfig, capacity: int, **overrides):
     return env.make_params(cfg, scen, **overrides)
 
 
-def run_trace(runner, params, trace, seed: int, repeats: int) -> RunResult:
+def run_trace(runner, params, trace, seed: int, repeats: int, inputs=None) -> RunResult:
     """Run one trace ``repeats`` times (first compiles); metrics and median time."""
     n = sc.replay_steps(trace.times_s, params.cfg)
     key = jax.random.PRNGKey(seed)
     times = []
+    extra = () if inputs is None else (inputs,)
     for _ in range(max(repeats, 1) + 1):
         t0 = time.perf_counter()
-        summary, logs = runner(params, n, key)
+        summary, logs = runner(params, n, key, *extra)
         jax.block_until_ready(summary)
         times.append(time.perf_counter() - t0)
     metrics = {k: to_python(v) for k, v in summary.items()}

@@ -1,0 +1,205 @@
+"""A searched bound: the best speed profile found for one trace, the whole trace known.
+
+The search is the cross-entropy method over the profile of commanded speeds, run
+with the jitted simulator on the very line that is judged (same warm-up, seed,
+delays): each generation replays a population of open-loop profiles in one
+vmapped call and keeps the best (elitism), so the result is never worse than the
+profiles it starts from. It starts from the profiles of given controllers
+(``rl``, ``counterff``, ``oracle:6:1`` by default), each made feasible.
+
+Feasible means what a controller may command: speeds in [v_min, v_max] and a change
+of at most ``RATE_MARGIN * a_max * dk`` from one control step to the next (from
+the warm-up's command on), so the executed speed respects a_B,max at every step.
+A candidate's perturbation is smooth (linear between knots ``knot_s`` apart), its
+rate then clipped. Candidates are ordered lexicographically: lost empty and partly
+filled boxes, then lost products, then mean |a_B|.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from eval import runs
+from eval.sweeps import _final_summary
+from packline import env
+
+RATE_MARGIN = 0.999  # below a_max: float32 mapping of actions must not cross it
+DEFAULT_SEEDS = ("rl", "counterff", "oracle:6:1")
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+    """Cross-entropy search settings.
+
+    Attributes:
+        generations: CEM generations after the seeds.
+        population: candidates per generation (one vmapped replay).
+        elites: candidates whose mean is the next generation's centre.
+        sigma: initial std of the knot perturbations [m/s].
+        decay: sigma's factor per generation.
+        knot_s: seconds between the perturbation's knots.
+        seed: PRNG seed of the search's noise.
+    """
+
+    generations: int = 8
+    population: int = 32
+    elites: int = 4
+    sigma: float = 0.006
+    decay: float = 0.7
+    knot_s: float = 8.0
+    seed: int = 0
+
+
+def rank_key(m: dict) -> tuple:
+    """The lexicographic order: boxes, then lost products, then mean |a_B| (lower first)."""
+    return (
+        m["lost_empty_boxes"] + m["lost_partial_boxes"],
+        m["products_lost"],
+        m["mean_abs_accel"],
+    )
+
+
+def project(commands: np.ndarray, v0: float, params) -> np.ndarray:
+    """The feasible profile nearest step by step: rate-limited from ``v0``, in the limits.
+
+    Args:
+        commands: float [..., n] commanded speeds by control step from t = 0.
+        v0: the warm-up's command (what executes before the first of them).
+        params: machine parameters (v_min, v_max, a_max, the control step).
+
+    Returns:
+        float32 [..., n] feasible commands.
+    """
+    r = RATE_MARGIN * float(params.a_max) * params.cfg.control_s
+    lo, hi = float(params.v_min), float(params.v_max)
+    out = np.empty(commands.shape, np.float64)
+    prev = np.full(commands.shape[:-1], v0, np.float64)
+    for k in range(commands.shape[-1]):
+        prev = np.clip(np.clip(commands[..., k], prev - r, prev + r), lo, hi)
+        out[..., k] = prev
+    return out.astype(np.float32)
+
+
+def make_scorer():
+    """Jitted ``score(params, n_steps, key, actions [P, n]) -> summaries [P]`` (vmapped)."""
+
+    def one(params, n_steps, key, actions):
+        last = actions.shape[0] - 1
+
+        def act(state, p):
+            return actions[jnp.clip(state.step, 0, last)]
+
+        return _final_summary(params, act, n_steps, key)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, None, None, 0)))
+
+
+def _noise(rng: np.random.Generator, count: int, n: int, cfg: SearchConfig, sigma: float):
+    """Smooth perturbations float [count, n]: linear between knots ``knot_s`` apart."""
+    knots = np.arange(0, n + cfg.knot_s, cfg.knot_s)
+    values = rng.normal(0.0, sigma, (count, knots.size))
+    steps = np.arange(n)
+    return np.stack([np.interp(steps, knots, v) for v in values])
+
+
+def _scores(scorer, params, n, key, commands: np.ndarray) -> list[dict]:
+    actions = np.asarray(env.action_of_speed(jnp.asarray(commands), params), np.float32)
+    out = jax.device_get(scorer(params, n, key, jnp.asarray(actions)))
+    return [{k: runs.to_python(v[i]) for k, v in out.items()} for i in range(len(commands))]
+
+
+def search(params, n: int, key, seeds: dict[str, np.ndarray], v0: float, cfg: SearchConfig,
+           scorer=None, progress: bool = True):  # fmt: skip
+    """Cross-entropy search of one trace's profile.
+
+    Args:
+        params: the line's params (the trace's scenario, the policy's delays).
+        n: control steps replayed.
+        key: the run's PRNG key (the same warm-up and jitter as the judged run).
+        seeds: name -> commanded speeds float [n] of a profile to start from.
+        v0: the warm-up's command.
+        cfg: search settings.
+        scorer: a :func:`make_scorer` to reuse (compiles once per shapes).
+        progress: show a bar over the generations.
+
+    Returns:
+        (commands float32 [n], metrics, history): the best profile, its metrics,
+        and per generation the best rank key so far (the seeds' first).
+    """
+    scorer = scorer or make_scorer()
+    rng = np.random.default_rng(cfg.seed)
+    names = list(seeds)
+    cands = project(np.stack([seeds[s] for s in names]), v0, params)
+    pad = -len(cands) % cfg.population
+    scored = _scores(scorer, params, n, key, np.concatenate([cands, cands[:1].repeat(pad, 0)]))
+    scored = scored[: len(cands)]
+    order = sorted(range(len(cands)), key=lambda i: rank_key(scored[i]))
+    best, best_m = cands[order[0]], scored[order[0]]
+    history = [dict(generation=0, start=names[order[0]], key=rank_key(best_m))]
+    centre, sigma = best.astype(np.float64), cfg.sigma
+    bar = tqdm(range(1, cfg.generations + 1), desc="bound", disable=not progress, file=sys.stderr)
+    for g in bar:
+        pop = project(centre + _noise(rng, cfg.population - 1, n, cfg, sigma), v0, params)
+        pop = np.concatenate([best[None], pop])  # the best so far stays in (elitism)
+        scored = _scores(scorer, params, n, key, pop)
+        order = sorted(range(len(pop)), key=lambda i: rank_key(scored[i]))
+        if rank_key(scored[order[0]]) < rank_key(best_m):
+            best, best_m = pop[order[0]], scored[order[0]]
+        centre = pop[order[: cfg.elites]].astype(np.float64).mean(axis=0)
+        sigma *= cfg.decay
+        history.append(dict(generation=g, key=rank_key(best_m)))
+        bar.set_postfix_str(f"boxes={history[-1]['key'][0]} lost={history[-1]['key'][1]}")
+    return best, best_m, history
+
+
+class Searcher:
+    """The bound of each trace in turn, compiling the seeds' runners and the scorer once.
+
+    Args:
+        seed_specs: controller specs (``eval.controllers.parse``) to start from.
+        log_len: the runners' log length (the longest trace's steps).
+        cfg: search settings.
+        progress: show the generations' bar.
+    """
+
+    def __init__(self, seed_specs, log_len: int, cfg: SearchConfig, progress: bool = True):
+        self.seed_specs = list(seed_specs)
+        self.runners = [runs.make_runner(s.make, log_len) for s in self.seed_specs]
+        self.scorer = make_scorer()
+        self.cfg = cfg
+        self.progress = progress
+
+    def __call__(self, trace, params, seed_params: list, seed: int):
+        """Search ``trace``'s profile on ``params``.
+
+        Args:
+            trace: a :class:`packline.traces.Trace`.
+            params: the bound's line (the trace, the policy's delays).
+            seed_params: each seed controller's params for the trace (its own
+                observation options and delays).
+            seed: the run's PRNG seed.
+
+        Returns:
+            (actions float32 [n], metrics, history) as :func:`search`, actions for
+            ``params``.
+        """
+        from packline import scenarios as sc
+
+        n = sc.replay_steps(trace.times_s, params.cfg)
+        seeds, v0 = {}, None
+        for spec, runner, p in zip(self.seed_specs, self.runners, seed_params):
+            log = runs.run_trace(runner, p, trace, seed, 0).log
+            seeds[spec.name] = np.asarray(log["command"], np.float64)
+            v0 = float(log["warmup"]["executing"][-1])
+        key = jax.random.PRNGKey(seed)
+        best, metrics, history = search(
+            params, n, key, seeds, v0, self.cfg, self.scorer, self.progress
+        )
+        actions = np.asarray(env.action_of_speed(jnp.asarray(best), params), np.float32)
+        return actions, metrics, history

@@ -1,0 +1,78 @@
+"""The searched bound: feasible, never worse than where it starts, replayed exactly."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from eval import bound as eb
+from eval import run as er
+from packline import env
+from packline import traces as tr
+
+
+@pytest.fixture(scope="module")
+def bound_run(tmp_path_factory, monkeypatch_module):
+    """bound:2:8 from counterff alone, on the first 60 s of validation scenario 4, logged."""
+    monkeypatch_module.setattr(eb, "DEFAULT_SEEDS", ("counterff",))
+    folder = tmp_path_factory.mktemp("bound")
+    full = tr.load_suite("validation")[3]
+    keep = full.times_s < 60.0
+    trace = folder / "s4.csv"
+    rows = "".join(f"{t:.3f},{ln}\n" for t, ln in zip(full.times_s[keep], full.lanes[keep]))
+    trace.write_text("time_s,lane\n" + rows)
+    argv = ["--trace", str(trace), "--no-progress", "--repeats", "0", "--warmup", "20"]
+    args = er.parser().parse_args(["--controller", "bound:2:8", *argv])
+    rows, _, logs = er.evaluate(args)
+    er.write_logs(folder / "log", rows, logs, args)
+    return rows[0], folder, argv
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as mp:
+        yield mp
+
+
+def test_bound_profile_replays_its_metrics_exactly(bound_run):
+    row, folder, argv = bound_run
+    prof = folder / "log" / "s4.profile.csv"
+    args = er.parser().parse_args(["--controller", f"profile:{prof}", *argv])
+    replay = er.evaluate(args)[0][0]
+    skip = {"controller", "ms_per_sim_s"} | {k for k in row if k.startswith("bound_")}
+    assert {k: v for k, v in replay.items() if k not in skip} == {
+        k: v for k, v in row.items() if k not in skip
+    }
+
+
+def test_bound_is_feasible_and_no_worse_than_its_start(bound_run):
+    row, folder, _ = bound_run
+    params = env.make_params()
+    with open(folder / "log" / "s4.profile.csv") as f:
+        prof = list(csv.DictReader(f))
+    cmd = np.array([float(r["command_m_per_s"]) for r in prof])  # warm-up rows first
+    speed = np.array([float(r["speed_m_per_s"]) for r in prof])
+    assert np.all(np.abs(np.diff(cmd)) <= float(params.a_max) + 1e-6)  # from the warm-up on
+    assert cmd.min() >= float(params.v_min) and cmd.max() <= float(params.v_max) + 1e-6
+    assert np.all(np.abs(np.diff(speed)) <= float(params.a_max) + 1e-6)
+    assert row["accel_violations"] == 0 and row["actions_clipped"] == 0
+    assert row["bound_start"] == "counterff"
+    assert eb.rank_key(row) <= tuple(row["bound_start_key"])
+    meta = json.loads((folder / "log" / "s4.run.json").read_text())
+    assert meta["delta_s"] == 8.0 and meta["controller"] == "bound:2:8"
+
+
+def test_rank_is_boxes_then_lost_then_smoothness():
+    a = dict(lost_empty_boxes=0, lost_partial_boxes=1, products_lost=0, mean_abs_accel=0.0)
+    b = dict(lost_empty_boxes=0, lost_partial_boxes=0, products_lost=9, mean_abs_accel=0.01)
+    c = dict(b, mean_abs_accel=0.001)
+    assert sorted([a, b, c], key=eb.rank_key) == [c, b, a]
+
+
+def test_project_limits_rate_and_range():
+    params = env.make_params()
+    out = eb.project(np.array([[0.5, 0.5, -1.0, 0.14, 0.14]]), 0.14, params)
+    r = eb.RATE_MARGIN * float(params.a_max)
+    assert out[0, 0] == pytest.approx(0.14 + r) and out[0, 2] >= 0.0
+    assert np.all(np.abs(np.diff(np.concatenate([[0.14], out[0]]))) <= r + 1e-6)
