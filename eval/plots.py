@@ -1,46 +1,541 @@
-"""Speed profiles and inflow of a run, as the paper's Fig. 4 (matplotlib, Agg)."""
+"""The paper's Fig. 4 for any set of controllers, and a policy's response to its features.
+
+Usage:
+    python -m eval.plots TRACE --controller A [B ...] [--out PNG] [--seed N] [--warmup S]
+        [--dt S] [--seconds S] [--no-progress]
+
+TRACE is a CSV trace or the name of a packaged one (``scenario_3``, ``stoppage_2``).
+Every controller (an ``eval.run --controller`` spec) replays the trace through
+``eval.run.evaluate``, so the Table I numbers in the legend are ``eval.run``'s for
+the same options. The figure (default ``plots/<trace>.png``): inflow per lane
+(products/min, moving window) on top, the box belt speed of every controller in
+the middle, cumulative lost products and lost boxes below, each loss marked at
+the second it happened. The legend lines are printed as well.
+"""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import math
+import sys
+import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
+
+from packline.config import EnvConfig
+
+# The ten entries of one observation frame (packline/observation.py), in order.
+FEATURES = (
+    "v_B current",
+    "v_B previous",
+    "inflow lane 0",
+    "inflow lane 1",
+    "empty box to checkout",
+    "1st product to checkout",
+    "2nd product to checkout",
+    "empty box present",
+    "1st product present",
+    "2nd product present",
+)
+FLAGS = frozenset(range(7, 10))  # presence flags: 0 or 1, the others in [-1, 1]
+
+# (log key, label, marker, line style) of the loss panels.
+_LOSSES = (
+    ("lost", "lost products", "x", "-"),
+    ("partial", "partly filled boxes", "o", "-"),
+    ("empty", "empty boxes", "s", "--"),
+)
 
 
-def speed_plot(name: str, logs: dict[str, dict], path: Path, window: int = 10) -> Path:
-    """Inflow (products/min per lane) and box belt speed of one or more controllers.
+@dataclasses.dataclass(frozen=True)
+class Replay:
+    """One controller's replay of one trace.
+
+    Attributes:
+        label: the controller's name (``eval.controllers.ControllerSpec.name``).
+        row: ``eval.run``'s Table I row (metrics and constraint checks).
+        log: the per-second log, ``eval.runs.LOG_KEYS`` -> float [n_steps].
+    """
+
+    label: str
+    row: dict
+    log: dict
+
+
+def resolve_trace(trace: str) -> Path:
+    """A trace file, or the packaged trace of that name (any suite).
+
+    Raises:
+        ValueError: neither a file nor a packaged trace's name.
+    """
+    from packline import traces as tr
+
+    path = Path(trace)
+    if path.is_file():
+        return path
+    for suite in tr.SUITES:
+        for packaged in tr.suite_trace_paths(suite):
+            if packaged.stem == trace:
+                return packaged
+    names = ", ".join(p.stem for s in tr.SUITES for p in tr.suite_trace_paths(s)[:1])
+    raise ValueError(f"trace {trace!r} is neither a file nor a packaged trace (e.g. {names})")
+
+
+def head_trace(path: str | Path, seconds: float, folder: str | Path) -> Path:
+    """Write the detections of the first ``seconds`` of a trace to ``folder``.
+
+    The copy keeps the trace's file name, so its replay bears the same name.
+
+    Raises:
+        ValueError: a non-positive ``seconds``, or no detection before it.
+        packline.traces.TraceError: an unreadable trace.
+    """
+    from packline import traces as tr
+
+    if not seconds > 0:
+        raise ValueError(f"--seconds must be positive, got {seconds:g}")
+    trace = tr.load_trace(path)
+    keep = trace.times_s < seconds
+    if not keep.any():
+        raise ValueError(f"{trace.path}: no detection in the first {seconds:g} s")
+    out = Path(folder) / Path(trace.path).name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lines = [f"{float(t)!r},{int(lane)}" for t, lane in zip(trace.times_s[keep], trace.lanes[keep])]
+    out.write_text("time_s,lane\n" + "\n".join(lines) + "\n")
+    return out
+
+
+def replay(
+    controller: str,
+    paths: Sequence[str | Path],
+    seed: int = 0,
+    warmup: float = EnvConfig.warmup_s,
+    dt: float = 0.05,
+) -> list[Replay]:
+    """Replay trace files with one controller through ``eval.run.evaluate``.
+
+    One compiled runner serves all ``paths``; every option not given is
+    ``eval.run``'s default (repeats 0: no timing beyond the one run after compiling).
+
+    Raises:
+        ValueError: a bad controller spec.
+        SystemExit: ``eval.run``'s refusal of a trace (``error: ...``).
+    """
+    from eval import run as er
+
+    argv = ["--controller", controller, "--trace", *map(str, paths)]
+    argv += ["--seed", str(seed), "--warmup", repr(float(warmup)), "--dt", repr(float(dt))]
+    rows, _, logs = er.evaluate(er.parser().parse_args([*argv, "--repeats", "0", "--no-progress"]))
+    return [Replay(row["controller"], row, log) for row, log in zip(rows, logs)]
+
+
+def run_controllers(
+    path: str | Path,
+    controllers: Sequence[str],
+    seed: int = 0,
+    warmup: float = EnvConfig.warmup_s,
+    dt: float = 0.05,
+    progress: bool = True,
+) -> list[Replay]:
+    """Replay one trace with each controller in turn (progress bar over controllers)."""
+    bar = tqdm(controllers, desc="controllers", disable=not progress, file=sys.stderr)
+    out = []
+    for spec in bar:
+        bar.set_postfix_str(spec)
+        out.extend(replay(spec, [path], seed, warmup, dt))
+    return out
+
+
+def loss_events(log: dict) -> list[tuple[int, str, int]]:
+    """Every loss of a per-second log, in time order.
+
+    Returns:
+        (t, kind, count): the second t that ends the control step in which
+        ``count`` losses of ``kind`` (``lost``, ``partial`` or ``empty``) happened.
+    """
+    events = []
+    for key, _, _, _ in _LOSSES:
+        steps = np.diff(np.asarray(log[key]), prepend=0.0)
+        events += [(int(k) + 1, key, int(round(steps[k]))) for k in np.flatnonzero(steps > 0)]
+    return sorted(events)
+
+
+def legend_label(row: dict) -> str:
+    """A controller's Table I numbers on one line (the figure's legend)."""
+    perf = row.get("performance_pct")
+    perf_text = "n/a" if perf is None or math.isnan(perf) else f"{perf:.2f} %"
+    return (
+        f"{row['controller']}: performance {perf_text}, lost {row['products_lost']}, "
+        f"empty {row['lost_empty_boxes']}, partly filled {row['lost_partial_boxes']}, "
+        f"mean|a_B| {1000.0 * row['mean_abs_accel']:.2f}e-3 m/s^2"
+    )
+
+
+def moving_rate(counts: np.ndarray, window: int) -> np.ndarray:
+    """Products per minute over a centred ``window``-second window, float [n].
+
+    Near the ends the window is cut to the seconds the log holds.
+    """
+    counts = np.asarray(counts, np.float64)
+    kernel = np.ones(window)
+    seconds = np.convolve(np.ones_like(counts), kernel, "same")
+    return np.convolve(counts, kernel, "same") * 60.0 / seconds
+
+
+def _loss_panel(ax, t, log, keys, color):
+    for key, _, marker, style in _LOSSES:
+        if key in keys:
+            y = np.asarray(log[key])
+            ax.step(t, y, where="post", color=color, ls=style, lw=1)
+            hit = np.flatnonzero(np.diff(y, prepend=0.0) > 0)
+            ax.plot(t[hit], y[hit], marker, color=color, ls="none", ms=6, mfc="none")
+
+
+def _loss_legend(ax, keys):
+    """Marker legend of a loss panel (the colours are the speed panel's)."""
+    from matplotlib.lines import Line2D
+
+    proxies = [
+        Line2D(
+            [],
+            [],
+            color="0.3",
+            ls=style,
+            marker=marker,
+            mfc="none",
+            label=f"{what} (a marker per second with a loss)",
+        )
+        for key, what, marker, style in _LOSSES
+        if key in keys
+    ]
+    ax.legend(handles=proxies, loc="upper left", fontsize=7, framealpha=0.9)
+
+
+def _draw(axes, t, replays, window, shade):
+    from matplotlib.ticker import MaxNLocator
+
+    ax0, ax1, ax2, ax3 = axes
+    first = replays[0].log
+    for lane, grey in ((0, "0.2"), (1, "0.6")):
+        ax0.plot(t, moving_rate(first[f"inflow{lane}"], window), color=grey, label=f"lane {lane}")
+    for i, rep in enumerate(replays):
+        ax1.plot(t, rep.log["speed"], color=f"C{i}", lw=1, label=rep.label)
+        _loss_panel(ax2, t, rep.log, ("lost",), f"C{i}")
+        _loss_panel(ax3, t, rep.log, ("partial", "empty"), f"C{i}")
+    for ax in axes:
+        for t0, t1 in shade:
+            ax.axvspan(t0, t1, color="0.85", lw=0)
+    ax0.set_ylabel(f"inflow [1/min]\n({window} s window)")
+    ax1.set_ylabel("v_B [m/s]")
+    ax2.set_ylabel("lost products\n(cumulative)")
+    ax3.set_ylabel("lost boxes\n(cumulative)")
+    ax3.set_xlabel("t [s]")
+    lo, hi = ax1.get_ylim()
+    ax1.set_ylim(lo, hi + 0.12 * len(replays) * (hi - lo))  # room for the legend
+    for ax in (ax2, ax3):
+        ax.set_ylim(-0.05 * max(1.5, ax.get_ylim()[1]), 1.1 * max(1.5, ax.get_ylim()[1]))
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax0.legend(loc="lower right", fontsize=8)
+    ax1.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    _loss_legend(ax2, ("lost",))
+    _loss_legend(ax3, ("partial", "empty"))
+
+
+def figure(
+    title: str,
+    replays: Sequence[Replay],
+    path: str | Path,
+    window: int = 10,
+    shade: Sequence[tuple[float, float]] = (),
+    xlim: tuple[float, float] | None = None,
+) -> Path:
+    """Inflow, box belt speeds and losses of several controllers on one trace (PNG).
 
     Args:
-        name: scenario name (title).
-        logs: controller label -> per-second log (``eval.runs.LOG_KEYS``).
-        path: PNG file to write.
-        window: seconds of the inflow moving sum.
+        title: the figure's title (the trace's name).
+        replays: the controllers' replays of one trace; a replay whose row is
+            empty is labelled by its name alone, otherwise by its Table I numbers.
+        path: PNG file to write (folders are made).
+        window: seconds of the inflow's moving window.
+        shade: (start, end) seconds to shade in every panel (a stoppage).
+        xlim: the seconds to show (default: the whole replay).
+
+    Returns:
+        ``path``.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax0, ax1, ax2) = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
-    first = next(iter(logs.values()))
-    t = np.arange(len(first["speed"]))
-    kernel = np.ones(window) * (60.0 / window)
-    for lane in (0, 1):
-        ax0.plot(t, np.convolve(first[f"inflow{lane}"], kernel, "same"), label=f"lane {lane}")
-    ax0.set_ylabel("inflow [1/min]")
-    ax0.legend(loc="lower right")
-    for label, log in logs.items():
-        ax1.plot(t, log["speed"], label=label, lw=1)
-        ax2.plot(t, log["lost"], label=f"{label}: lost products", lw=1)
-        ax2.plot(t, log["partial"], ls="--", lw=1, label=f"{label}: partly filled boxes")
-    ax1.set_ylabel("v_B [m/s]")
-    ax1.legend(loc="lower right")
-    ax2.set_ylabel("cumulative")
-    ax2.set_xlabel("t [s]")
-    ax2.legend(loc="upper left", fontsize=7)
-    ax0.set_title(name)
+    if not replays:
+        raise ValueError("no replay to plot")
+    labelled = [dataclasses.replace(r, label=legend_label(r.row)) if r.row else r for r in replays]
+    t = np.arange(1, len(replays[0].log["speed"]) + 1, dtype=np.float64)
+    fig, axes = plt.subplots(
+        4, 1, figsize=(12, 9.5), sharex=True, gridspec_kw=dict(height_ratios=[2, 3, 2, 1.5])
+    )
+    _draw(axes, t, labelled, window, shade)
+    axes[0].set_title(title)
+    axes[-1].set_xlim(*(xlim or (0, t[-1])))
     fig.tight_layout()
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def speed_plot(name: str, logs: dict[str, dict], path: Path, window: int = 10) -> Path:
+    """The figure for per-second logs alone (what ``eval.run --plot`` writes).
+
+    Args:
+        name: scenario name (title).
+        logs: controller label -> per-second log (``eval.runs.LOG_KEYS``).
+        path: PNG file to write.
+        window: seconds of the inflow moving window.
+    """
+    return figure(name, [Replay(label, {}, log) for label, log in logs.items()], path, window)
+
+
+@dataclasses.dataclass(frozen=True)
+class Response:
+    """A policy's commanded speed with one feature of a recorded observation swept.
+
+    Attributes:
+        values: float [F, V] the swept values of each of the F = 10 features
+            (the presence flags over [0, 1], the others over [-1, 1]).
+        newest: float [I, F, V] speed [m/s] with the feature of the newest frame set.
+        every: float [I, F, V] speed with the feature of every frame of the history set.
+        recorded: float [I, F] each feature's value in the newest recorded frame.
+        chosen: float [I] the speed the policy commanded for the recorded observation.
+        prior: float [I, F, V] the feed-forward of the counted inflow for the
+            newest-frame sweep (``packline.env.feed_forward_action``; the prior an
+            ``ff_prior`` policy acts around): flat but for the two inflow features.
+    """
+
+    values: np.ndarray
+    newest: np.ndarray
+    every: np.ndarray
+    recorded: np.ndarray
+    chosen: np.ndarray
+    prior: np.ndarray
+
+
+def record_observations(
+    policy_path: str | Path,
+    path: str | Path,
+    seed: int = 0,
+    warmup: float = EnvConfig.warmup_s,
+    dt: float = 0.05,
+):
+    """The observation the policy acted on at every control step of a trace's replay.
+
+    The line is set up as ``eval.run`` sets it up for ``rl:POLICY_PATH`` with its
+    defaults (the policy's training options), so the states are its replay's.
+
+    Returns:
+        (obs, params, products_lost): float32 [n_steps, D] the observation at
+        instant k (before the step's action; D = history x 10, followed by the
+        line's state for an ``actor_state`` policy), the env params, and the
+        products the replay lost (``eval.run``'s ``products_lost``).
+    """
+    import jax
+
+    from eval import controllers as ec
+    from eval.run import replay_setup
+    from eval.runs import trace_params
+    from packline import env, scenarios, traces
+    from packline import metrics as mt
+    from train.policy import load_policy
+
+    spec = ec.parse(f"rl:{policy_path}")
+    trace = traces.load_trace(path)
+    over = dict(spec.env_overrides)
+    over["delta_s"] = over.get("delta_s", spec.delta_s)
+    cfg, over, capacity = replay_setup([trace], over, dt, warmup)
+    params = trace_params(trace, cfg, capacity, **over)
+    n = scenarios.replay_steps(trace.times_s, cfg)
+    act = spec.make(params)
+    extra = load_policy(str(policy_path)).actor_state  # reads the line's state after obs
+
+    @jax.jit
+    def run(params, key):
+        def step(state, _):
+            obs = env.observe(state, params)
+            if extra:
+                obs = jax.numpy.concatenate([obs, env.actor_extra(state, params)])
+            state = env.step(state, act(state, params), params)[0]
+            return state, obs
+
+        state, obs = jax.lax.scan(step, env.reset(key, params), length=n)
+        return obs, mt.summary(state.counters)["products_lost"]
+
+    obs, lost = run(params, jax.random.PRNGKey(seed))
+    return np.asarray(obs), params, int(lost)
+
+
+def sweep_values(points: int = 41) -> np.ndarray:
+    """The values each feature is swept over, float [10, points]."""
+    full, flag = np.linspace(-1.0, 1.0, points), np.linspace(0.0, 1.0, points)
+    return np.stack([flag if f in FLAGS else full for f in range(len(FEATURES))])
+
+
+def _sweep(policy, obs, values, params):
+    """Speeds [3, I, F, V] (newest frame set, every frame set, the newest's feed-forward)
+    and [I] (as recorded)."""
+    import jax.numpy as jnp
+
+    from packline import env
+
+    n_obs, nf, h = obs.shape[0], len(FEATURES), params.cfg.history
+    points = values.shape[1]
+    base = jnp.broadcast_to(obs[:, None, None, :], (n_obs, nf, points, obs.shape[1]))
+    frames = base[..., : h * nf].reshape(n_obs, nf, points, h, nf)
+    feature = jnp.arange(nf)[None, :, None, None, None] == jnp.arange(nf)
+    newest = (jnp.arange(h) == h - 1)[:, None]
+    value = values[None, :, :, None, None]
+
+    def swept(mask):
+        x = jnp.where(mask, value, frames).reshape(n_obs, nf, points, h * nf)
+        return jnp.concatenate([x, base[..., h * nf :]], axis=-1)
+
+    def speed(action):
+        return env.speed_of_action(action, params)
+
+    one, every = swept(feature & newest), swept(feature)
+    prior = speed(env.feed_forward_action(one, params))
+    out = jnp.stack([speed(policy.act(one, params)), speed(policy.act(every, params)), prior])
+    return out, speed(policy.act(obs, params))
+
+
+def feature_response(policy, obs: np.ndarray, params, points: int = 41) -> Response:
+    """Sweep each feature of recorded observations and read the policy's command.
+
+    Args:
+        policy: a ``train.policy.Policy``.
+        obs: float32 [I, D] recorded observations (``record_observations``).
+        params: the env params they were recorded with.
+        points: values per sweep.
+
+    Returns:
+        The :class:`Response` of the I observations.
+    """
+    import jax
+
+    obs = np.asarray(obs, np.float32)
+    values = sweep_values(points)
+    h, nf = params.cfg.history, len(FEATURES)
+    swept, chosen = jax.jit(_sweep)(policy, obs, values.astype(np.float32), params)
+    swept = np.asarray(swept)
+    recorded = obs[:, (h - 1) * nf : h * nf]
+    return Response(values, swept[0], swept[1], recorded, np.asarray(chosen), swept[2])
+
+
+def response_plot(resp: Response, instants: Sequence[int], path: str | Path) -> Path:
+    """One panel per feature: the commanded speed against the swept feature (PNG).
+
+    Solid: the newest frame's feature set; dashed: every frame's; dotted: the
+    feed-forward of the counted inflow for the newest frame's (where it is not
+    flat). A dot marks the recorded observation (its value and the speed chosen).
+
+    Args:
+        resp: the sweep (``feature_response``) of observations at ``instants``.
+        instants: the control instant [s] of each observation (legend).
+        path: PNG file to write.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 5, figsize=(16, 6.5), sharey=True)
+    for f, ax in enumerate(axes.flat):
+        for i, k in enumerate(instants):
+            color = f"C{i}"
+            ax.plot(resp.values[f], resp.newest[i, f], color=color, lw=1.2, label=f"t = {k} s")
+            ax.plot(resp.values[f], resp.every[i, f], color=color, lw=1, ls="--")
+            ax.plot(resp.recorded[i, f], resp.chosen[i], "o", color=color, ms=5)
+            if np.ptp(resp.prior[i, f]) > 1e-6:  # the feed-forward reads this feature
+                ax.plot(resp.values[f], resp.prior[i, f], color=color, lw=0.8, ls=":")
+        ax.set_title(f"{f}: {FEATURES[f]}", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("commanded v_B [m/s]")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(
+        "commanded speed, one feature swept: solid = newest frame, dashed = every frame, "
+        "dotted = feed-forward of the newest frame's inflow"
+    )
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.plots", description=__doc__.split("\n")[0])
+    p.add_argument("trace", help="CSV trace, or a packaged trace's name (scenario_3, stoppage_1)")
+    p.add_argument(
+        "--controller", nargs="+", required=True, metavar="SPEC", help="eval.run controllers"
+    )
+    p.add_argument("--out", help="PNG to write (default plots/<trace>.png)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
+    p.add_argument(
+        "--warmup", type=float, default=EnvConfig.warmup_s, help="steady warm-up before t = 0 [s]"
+    )
+    p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
+    p.add_argument("--seconds", type=float, help="replay only the trace's first SECONDS")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _replays(args) -> tuple[Path, list[Replay]]:
+    """Check every input, then replay; ValueError or SystemExit(str) on bad input."""
+    from eval import controllers as ec
+    from packline import traces
+
+    for spec in args.controller:
+        ec.parse(spec)
+    path = resolve_trace(args.trace)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.seconds is not None:
+            path = head_trace(path, args.seconds, tmp)
+        traces.load_trace(path)
+        out = run_controllers(
+            path, args.controller, args.seed, args.warmup, args.dt, not args.no_progress
+        )
+    return path, out
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        path, replays = _replays(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except SystemExit as err:  # eval.run's refusal of a trace: "error: ..."
+        if not isinstance(err.code, str):
+            raise
+        print(err.code if err.code.startswith("error:") else f"error: {err.code}", file=sys.stderr)
+        return 2
+    title = f"{path.stem}  (seed {args.seed}, warm-up {args.warmup:g} s, dt {args.dt:g} s)"
+    if args.seconds is not None:
+        title = f"{path.stem}, first {args.seconds:g} s" + title[len(path.stem) :]
+    out = Path(args.out) if args.out else Path("plots") / f"{path.stem}.png"
+    figure(title, replays, out)
+    for rep in replays:
+        print(legend_label(rep.row))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
