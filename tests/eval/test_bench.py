@@ -30,3 +30,32 @@ def test_cli_refuses_no_repeats(capsys):
         bench.main(["--trainer", "--repeats", "0"])
     assert err.value.code == 2
     assert "--repeats must be >= 1" in capsys.readouterr().err
+
+
+def test_table_has_every_peer_ratio_and_target():
+    r = {
+        "sim_seconds_per_wall_second": {
+            "1": 900.0,
+            "64": 20_000.0,
+            "1024": 50_000.0,
+            "4096": 60_000.0,
+        },
+        "ms_per_sim_s": {"baseline": 0.5, "rl": 0.8},
+        "compile_s": {"lines 1": 3.0},
+        "simpy_ms_per_sim_s": 2.0,
+        "train_env_steps_per_s": 10_000.0,
+        "brax_train_env_steps_per_s": 5_000.0,
+        "gymnasium_sb3_env_steps_per_s": None,  # a peer not run
+    }
+    r["ratios"] = bench.ratios(r)
+    assert r["ratios"]["ms_per_sim_s_ours_over_simpy"] == pytest.approx(0.25)
+    assert r["ratios"]["train_env_steps_per_s_ours_over_brax"] == pytest.approx(2.0)
+    assert r["ratios"]["train_env_steps_per_s_ours_over_sb3"] is None
+    text = bench.format_table(r)
+    assert "60,000" in text and "not met: 60% of it" in text and "8.0x over" in text
+    assert "SB3" in text and "not run" in text and "compilation, apart: lines 1 3.0 s" in text
+
+
+def test_one_line_runs_on_one_device():
+    r = bench.benchmark(1, 2, 1)
+    assert r["devices"] == 1 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] >= 0
