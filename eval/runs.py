@@ -91,18 +91,19 @@ def trace_params(trace, cfg: EnvConfig, capacity: int, **overrides):
 
 
 def run_trace(runner, params, trace, seed: int, repeats: int, inputs=None) -> RunResult:
-    """Run one trace ``repeats`` times (first compiles); metrics and median time."""
+    """Run one trace ``repeats`` times after a first run that compiles; metrics and the
+    median time (``repeats`` 0: the first run alone, and no time: ``ms_per_sim_s`` None)."""
     n = sc.replay_steps(trace.times_s, params.cfg)
     key = jax.random.PRNGKey(seed)
     times = []
     extra = () if inputs is None else (inputs,)
-    for _ in range(max(repeats, 1) + 1):
+    for _ in range(max(repeats, 0) + 1):
         t0 = time.perf_counter()
         summary, logs = runner(params, n, key, *extra)
         jax.block_until_ready(summary)
         times.append(time.perf_counter() - t0)
     metrics = {k: to_python(v) for k, v in summary.items()}
-    metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n
+    metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n if repeats > 0 else None
     metrics["replayed_s"] = n * params.cfg.control_s
     warm = {k: np.asarray(v) for k, v in logs.pop("warmup").items()}
     log = {k: np.asarray(v)[:n] for k, v in logs.items()}
