@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eval import runs
+from eval.compare import rank_key  # the order every comparison uses
 from eval.sweeps import _final_summary
 from packline import env
 
@@ -54,15 +55,6 @@ class SearchConfig:
     decay: float = 0.7
     knot_s: float = 8.0
     seed: int = 0
-
-
-def rank_key(m: dict) -> tuple:
-    """The lexicographic order: boxes, then lost products, then mean |a_B| (lower first)."""
-    return (
-        m["lost_empty_boxes"] + m["lost_partial_boxes"],
-        m["products_lost"],
-        m["mean_abs_accel"],
-    )
 
 
 def project(commands: np.ndarray, v0: float, params) -> np.ndarray:
