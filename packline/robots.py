@@ -13,6 +13,7 @@ scheduler unassigned (see :func:`picks`).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 
@@ -74,6 +75,42 @@ def init(queue: int) -> Robots:
         hand_made=z,
         pending=f,
     )
+
+
+def when_any(active, fn, idle, *operands):
+    """``fn(*operands)`` where ``active``, else ``idle(*operands)``, decided per batch.
+
+    ``idle`` must return exactly what ``fn`` returns for a line whose ``active`` is
+    False (a skip of work that would change nothing), so the result has the same
+    bits either way. Unbatched, this is a ``lax.cond`` on ``active``; under ``vmap``
+    the decision is taken once for the whole batch (``fn`` runs, vmapped, when any
+    line is active), where a batched ``cond`` would run both branches on every line.
+
+    Args:
+        active: bool [] whether this line has work for ``fn``.
+        fn, idle: functions of ``operands`` returning the same structure.
+        *operands: pytrees of arrays (all inputs: nothing batched may be closed over).
+
+    Returns:
+        The output of ``fn`` (or ``idle``).
+    """
+
+    @jax.custom_batching.custom_vmap
+    def gate(active, operands):
+        return jax.lax.cond(active, lambda o: fn(*o), lambda o: idle(*o), operands)
+
+    @gate.def_vmap
+    def rule(axis_size, in_batched, active, operands):
+        axes = tuple(jax.tree.map(lambda b: 0 if b else None, in_batched[1]))
+
+        def batched(f):
+            return lambda o: jax.vmap(f, in_axes=axes, axis_size=axis_size)(*o)
+
+        pred = jnp.any(active) if in_batched[0] else active
+        out = jax.lax.cond(pred, batched(fn), batched(idle), operands)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return gate(active, tuple(operands))
 
 
 def window(params: EnvParams):
@@ -187,6 +224,22 @@ def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Tic
 
 def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, tk: Ticks):
     """Re-plan the first robot with an invalidated place (one per tick).
+
+    Skipped (:func:`when_any`) while no robot has one: that re-plan changes nothing.
+
+    Returns:
+        (robots, boxes, replanned, rejected): int32 [2] counts by tag.
+    """
+
+    def idle(rb, boxes, *_):
+        zero = jnp.zeros((2,), jnp.int32)
+        return rb, boxes, zero, zero
+
+    return when_any(jnp.any(rb.pending), _replan, idle, rb, boxes, table, offset, tick, params, tk)
+
+
+def _replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, tk: Ticks):
+    """:func:`replan`, run whether or not a robot has an invalidated place.
 
     Candidate instants are spread over the hold; the earliest one at which a box of
     the robot's pattern with a free slot in its layer is in reach wins.
