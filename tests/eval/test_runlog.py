@@ -1,4 +1,7 @@
-"""The run log (eval.run --log) and the open-loop replay of its profile (profile:FILE)."""
+"""The run log (eval.run --log) and the open-loop replay of its profile (profile:FILE).
+
+A profile with the planned delay (delta 8) replays exactly too: tests/eval/test_bound.py.
+"""
 
 import csv
 import json
@@ -55,14 +58,6 @@ def test_logged_profile_replays_the_baseline_exactly(short_trace, baseline_log):
     assert replay["delta_s"] == row["delta_s"] == 0.0  # the delays of the run.json beside it
     _same_run(replay, row)
     assert row["products_replanned"] > 0  # a run whose speed changes moved planned places
-
-
-def test_logged_profile_replays_counterff_exactly(tmp_path, short_trace):
-    row, log, args = _run(short_trace, "counterff", "--warmup", "20")
-    er.write_logs(tmp_path, [row], [log], args)
-    replay, _, _ = _run(short_trace, f"profile:{tmp_path / 'short.profile.csv'}", "--warmup", "20")
-    assert replay["delta_s"] == row["delta_s"] == 8.0
-    _same_run(replay, row)
 
 
 def test_log_holds_every_detection_warmup_included(short_trace, baseline_log):
