@@ -32,6 +32,7 @@ import argparse
 import json
 import statistics
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -142,7 +143,7 @@ def computation_time(controller: str, trace_path: str, repeats: int, log_dir=Non
     total = time.perf_counter() - t0
     row = rows[0]
     if log_dir is not None:
-        er.write_logs(log_dir, rows, logs, args)
+        er.write_logs(Path(log_dir), rows, logs, args)
     run_s = row["ms_per_sim_s"] * row["replayed_s"] / 1000.0
     return dict(ms_per_sim_s=row["ms_per_sim_s"], compile_s=max(total - (repeats + 1) * run_s, 0))
 

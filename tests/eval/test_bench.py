@@ -59,3 +59,11 @@ def test_table_has_every_peer_ratio_and_target():
 def test_one_line_runs_on_one_device():
     r = bench.benchmark(1, 2, 1)
     assert r["devices"] == 1 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] >= 0
+
+
+def test_computation_time_writes_the_log_simpy_reads(tmp_path):
+    trace = tmp_path / "short.csv"
+    trace.write_text("time_s,lane\n" + "".join(f"{0.5 * i:.3f},{i % 2}\n" for i in range(40)))
+    r = bench.computation_time("baseline", str(trace), 1, str(tmp_path / "log"))
+    assert r["ms_per_sim_s"] > 0 and r["compile_s"] >= 0
+    assert (tmp_path / "log" / "short.profile.csv").is_file()
