@@ -594,6 +594,18 @@ def box_life(env: simpy.Environment, line: Line, box: Box):
 # ---------------------------------------------------------------- inputs
 
 
+def _csv_rows(path: Path, need: tuple[str, ...]) -> list[dict]:
+    """The rows of a CSV file that has the columns ``need``; ValueError naming the file."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if not set(need) <= set(reader.fieldnames or ()):
+                raise ValueError(f"{path}: needs the columns {','.join(need)}")
+            return list(reader)
+    except OSError as err:
+        raise ValueError(f"{path}: {err.strerror}") from None
+
+
 def read_detections(path: str | Path) -> list[tuple[float, int]]:
     """``(time_s, lane)`` of every row of a detection log (``time_s,lane``), in order.
 
@@ -601,14 +613,7 @@ def read_detections(path: str | Path) -> list[tuple[float, int]]:
         ValueError: a missing file or column, a bad row (with its line), unsorted times.
     """
     path = Path(path)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            if not {"time_s", "lane"} <= set(reader.fieldnames or ()):
-                raise ValueError(f"{path}: needs the columns time_s,lane")
-            rows = list(reader)
-    except OSError as err:
-        raise ValueError(f"{path}: {err.strerror}") from None
+    rows = _csv_rows(path, ("time_s", "lane"))
     out = []
     for line, r in enumerate(rows, start=2):
         try:
@@ -629,14 +634,7 @@ def read_profile_rows(path: str | Path) -> list[tuple[int, float, float, float]]
     """
     path = Path(path)
     need = ("step", "command_m_per_s", "executing_m_per_s", "speed_m_per_s")
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            if not set(need) <= set(reader.fieldnames or ()):
-                raise ValueError(f"{path}: needs the columns {','.join(need)}")
-            rows = list(reader)
-    except OSError as err:
-        raise ValueError(f"{path}: {err.strerror}") from None
+    rows = _csv_rows(path, need)
     out = []
     for line, r in enumerate(rows, start=2):
         try:
