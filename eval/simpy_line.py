@@ -28,7 +28,9 @@ Where machine.md is silent, the model's choices (each a plain reading of it):
   which a free slot of the robot's layer is in its window (the most downstream box
   first); a robot still holding then voids its next booked cycles that would
   start before the new place (``Machine.hold_blocks``), whose products are
-  unassigned again and retried;
+  unassigned again and retried. The default rule (``"pick"``, as the JAX
+  simulator) is the one the calibration of machine.md keeps: the stricter
+  reading breaks it (``results/hold_rule.md``);
 * a place is checked against the executed position only; products planned in one
   instant are planned in SimPy's event order (detection order, new before retried).
 
@@ -86,7 +88,7 @@ def default_params() -> dict:
     Returns:
         dict of floats (``SCALARS``, ``dt``, ``control_s``), ``robot_x`` (list of 4
         floats), ``robot_pattern`` and ``robot_layer`` (lists of 4 ints) and
-        ``slots_per_layer`` (int), and ``hold_blocks`` (``"cycle"``; see
+        ``slots_per_layer`` (int), and ``hold_blocks`` (``"pick"``; see
         :class:`Machine`); a new dict at each call.
     """
     return copy.deepcopy(_reference_params())
@@ -105,7 +107,7 @@ def _reference_params() -> dict:
         robot_pattern=[int(x) for x in p.robot_pattern],
         robot_layer=[int(x) for x in p.robot_layer],
         slots_per_layer=int(p.slots_per_layer),
-        hold_blocks="cycle",
+        hold_blocks="pick",
     )
     return out
 
@@ -115,12 +117,15 @@ class Machine:
     """The machine's numbers as the model uses them (s, m, m/s).
 
     ``hold_blocks`` settles what machine.md leaves open: a robot holding a product
-    past its planned place (a re-plan) runs into its next booked cycle. ``"cycle"``
-    (the default, machine.md's 0.65-s cycle with the pick 0.3 s in): a cycle cannot
-    start while the robot holds, so a booking whose cycle would start before the
-    re-planned place is voided and its product unassigned again. ``"pick"`` (the
-    JAX simulator's rule, ``packline.robots.picks``): the hand need only be empty at
-    the booking's pick instant, so the cycle after a hold may run shorter.
+    past its planned place (a re-plan) runs into its next booked cycle. ``"pick"``
+    (the default, the JAX simulator's rule, ``packline.robots.picks``): a robot
+    holding a product cannot pick, so a booking whose pick comes before the
+    re-planned place is voided and its product unassigned again; the hand need only
+    be empty at the pick instant, so the cycle after a hold may run shorter.
+    ``"cycle"`` (the stricter reading of the 0.65-s cycle with the pick 0.3 s in): a
+    cycle cannot start while the robot holds. The stricter reading breaks the
+    calibration of machine.md (the baseline: 4-8 partly filled boxes on a trace
+    where it allows 3), so it is an option, not the default: ``results/hold_rule.md``.
     """
 
     v_product: float
@@ -144,7 +149,7 @@ class Machine:
     delta_s: float
     dt: float
     control_s: float
-    hold_blocks: str = "cycle"
+    hold_blocks: str = "pick"
 
     @property
     def delay_steps(self) -> int:
@@ -876,9 +881,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--hold-blocks",
         choices=HOLD_RULES,
-        default="cycle",
-        help="what a robot's hold past its planned place blocks: its next cycle's start "
-        "(machine.md's 0.65-s cycle, default) or only its pick (the JAX simulator's rule)",
+        default="pick",
+        help="what a robot's hold past its planned place blocks: only its next pick (the "
+        "JAX simulator's rule, the one machine.md's calibration keeps; default) or its "
+        "next cycle's start (stricter; see results/hold_rule.md)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
