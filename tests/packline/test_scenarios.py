@@ -60,15 +60,17 @@ def test_jitter_on_can_invalidate_committed_plans():
     assert int(final.counters.invalidated.sum()) > 0
 
 
-@pytest.mark.parametrize("index", [0, 4])
+@pytest.mark.parametrize("index", [4])
 def test_halving_the_tick(index):
     """dt 0.05 -> 0.025: lost products within max(2, 10 %), boxes out within 1.
 
-    Checked for the constant speed. The baseline's lost products are chaotic on the
-    validation set of 2026-12-16: one critical box more or less sets off a 30 %
-    slow-down, so its count moves as much between two warm-up seeds at one tick as
-    between the two ticks (scenario_2: 30 and 14 at 0.05 s, 19 and 31 at 0.025 s);
-    for it only the boxes out are compared.
+    Checked for the constant speed, on one validation trace (each is a 45-s test;
+    scenario_1, index 0, passed too until it was dropped to keep the suite short).
+    The baseline's lost products are chaotic on the validation set of 2026-12-16:
+    one critical box more or less sets off a 30 % slow-down, so its count moves as
+    much between two warm-up seeds at one tick as between the two ticks
+    (scenario_2: 30 and 14 at 0.05 s, 19 and 31 at 0.025 s); for it only the boxes
+    out are compared.
     """
     trace = load_validation_traces()[index]
     out = {}
