@@ -124,7 +124,7 @@ class Machine:
     be empty at the pick instant, so the cycle after a hold may run shorter.
     ``"cycle"`` (the stricter reading of the 0.65-s cycle with the pick 0.3 s in): a
     cycle cannot start while the robot holds. The stricter reading breaks the
-    calibration of machine.md (the baseline: 4-8 partly filled boxes on a trace
+    calibration of machine.md (the baseline: up to 10 partly filled boxes on a trace
     where it allows 3), so it is an option, not the default: ``results/hold_rule.md``.
     """
 
