@@ -127,6 +127,43 @@ def replay_setup(traces, overrides: dict, dt: float, warmup_s: float):
     return cfg, over, sc.trace_capacity(longest)
 
 
+def trace_row(trace, params, controller: str, dt: float, seed: int, warmup_s: float, **metrics):
+    """A Table I row of one replayed trace: its settings, ``metrics``, the constraint checks.
+
+    Raises:
+        RuntimeError: the replay did not detect every product of the trace.
+    """
+    row = dict(
+        name=trace.name,
+        controller=controller,
+        gamma_s=float(params.gamma_s),
+        delta_s=float(params.delta_s),
+        dt_s=dt,
+        inflow_window_s=params.cfg.inflow_window_s,
+        obs_matching=bool(params.obs_matching),
+        seed=seed,
+        warmup_s=warmup_s,
+        duration_s=trace.duration_s,
+        **metrics,
+    )
+    row.update(tables.constraint_checks(row, float(params.a_max)))
+    if row["products_detected"] != len(trace):
+        raise RuntimeError(
+            f"internal error: {trace.name} replayed {row['products_detected']} "
+            f"of {len(trace)} products"
+        )
+    return row
+
+
+def table_title(rows: list[dict]) -> str:
+    """The table's first line: controller, delays, tick and observation matching."""
+    r = rows[0]
+    return (
+        f"{r['controller']}  gamma={r['gamma_s']:g} s  delta={r['delta_s']:g} s"
+        f"  dt={r['dt_s']:g} s  obs_matching={r['obs_matching']}"
+    )
+
+
 def evaluate(args) -> tuple[list[dict], dict, list]:
     """Run every trace; return rows, summary and the logs."""
     spec = ec.parse(args.controller)
@@ -151,27 +188,21 @@ def evaluate(args) -> tuple[list[dict], dict, list]:
         extra = bound.search(trace, params, log_len) if bound else {}
         inputs = extra.pop("inputs", None)
         res = run_trace(runner, params, trace, args.seed, args.repeats, inputs)
-        row = dict(
-            name=trace.name,
-            controller=spec.name,
-            gamma_s=float(params.gamma_s),
-            delta_s=float(params.delta_s),
-            dt_s=args.dt,
-            inflow_window_s=params.cfg.inflow_window_s,
-            obs_matching=bool(params.obs_matching),
-            seed=args.seed,
-            warmup_s=args.warmup,
-            duration_s=trace.duration_s,
-            **res.metrics,
-            **extra,
-        )
-        row.update(tables.constraint_checks(row, float(params.a_max)))
-        if row["products_detected"] != len(trace):
-            raise SystemExit(
-                f"internal error: {trace.name} replayed {row['products_detected']} "
-                f"of {len(trace)} products"
+        try:
+            rows.append(
+                trace_row(
+                    trace,
+                    params,
+                    spec.name,
+                    args.dt,
+                    args.seed,
+                    args.warmup,
+                    **res.metrics,
+                    **extra,
+                )
             )
-        rows.append(row)
+        except RuntimeError as err:
+            raise SystemExit(str(err)) from None
         logs.append(res.log)
     return rows, tables.summarise(rows), logs
 
@@ -220,10 +251,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    title = (
-        f"{rows[0]['controller']}  gamma={rows[0]['gamma_s']:g} s  delta={rows[0]['delta_s']:g} s"
-        f"  dt={args.dt:g} s  obs_matching={rows[0]['obs_matching']}"
-    )
+    title = table_title(rows)
     if args.warmup != EnvConfig.warmup_s:
         title += f"  warm-up={args.warmup:g} s"
     if rows[0]["inflow_window_s"] != EnvConfig.inflow_window_s:  # a policy trained so

@@ -26,6 +26,7 @@ from brax.envs.wrappers.training import VmapWrapper
 
 from packline import env
 from packline.config import EnvParams
+from train.rollout import select_lines  # jax-only module: no import cycle
 
 __all__ = ["PacklineEnv", "FreshResetWrapper", "default_params", "wrap_for_training"]
 
@@ -163,15 +164,6 @@ class PacklineEnv(brax_base.Env):
         )
 
 
-def _select(mask: jnp.ndarray, new, old):
-    """Per line, ``new`` where ``mask`` [N] is True and ``old`` elsewhere (pytrees)."""
-
-    def pick(n, o):
-        return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
-
-    return jax.tree_util.tree_map(pick, new, old)
-
-
 class FreshResetWrapper(brax_base.Wrapper):
     """N vmapped lines; a finished line starts a new scenario from its ``reset_key``.
 
@@ -193,7 +185,7 @@ class FreshResetWrapper(brax_base.Wrapper):
 
         def fresh(_):
             new = self.env.reset(nstate.info["reset_key"])
-            return _select(done, (new.pipeline_state, new.obs, new.info["reset_key"]), carried)
+            return select_lines(done, (new.pipeline_state, new.obs, new.info["reset_key"]), carried)
 
         line, obs, key = jax.lax.cond(jnp.any(done), fresh, lambda _: carried, None)
         return nstate.replace(pipeline_state=line, obs=obs, info=dict(nstate.info, reset_key=key))

@@ -47,7 +47,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from eval import tables
-from eval.run import replay_setup
+from eval.run import replay_setup, table_title, trace_row
 from eval.runs import make_runner, run_trace, trace_params
 from packline import env
 from packline import scenarios as sc
@@ -478,27 +478,8 @@ def validate(act, config: PPOConfig, seed: int = 0, repeats: int = 3, progress: 
     for trace in tqdm(traces, desc="validation", disable=not progress, file=sys.stderr):
         params = trace_params(trace, cfg, capacity, **over)
         res = run_trace(runner, params, trace, seed, repeats)
-        row = dict(
-            name=trace.name,
-            controller=CONTROLLER,
-            gamma_s=float(params.gamma_s),
-            delta_s=float(params.delta_s),
-            dt_s=dt,
-            inflow_window_s=params.cfg.inflow_window_s,
-            obs_matching=bool(params.obs_matching),
-            seed=seed,
-            warmup_s=warmup,
-            duration_s=trace.duration_s,
-            **res.metrics,
-        )
-        if row["products_detected"] != len(trace):
-            raise RuntimeError(f"{trace.name} replayed {row['products_detected']} of {len(trace)}")
-        rows.append({**row, **tables.constraint_checks(row, float(params.a_max))})
-    r0 = rows[0]
-    title = (
-        f"{CONTROLLER}  gamma={r0['gamma_s']:g} s  delta={r0['delta_s']:g} s  dt={dt:g} s"
-        f"  obs_matching={r0['obs_matching']}"
-    )
+        rows.append(trace_row(trace, params, CONTROLLER, dt, seed, warmup, **res.metrics))
+    title = table_title(rows)
     return rows, tables.summarise(rows), title
 
 
