@@ -46,7 +46,8 @@ class ReplayOptions:
         dt: simulation tick [s].
         seed: PRNG seed (jitter, warm-up).
         warmup_s: steady warm-up before t = 0 [s] (whole control steps).
-        repeats: timed runs per trace after the compiling one (0: run once, no time).
+        repeats: timed runs per trace after the compiling one, each trace alone (0:
+            every trace in one vmapped call, untimed).
         gamma_s: control delay [s], or None for the controller's.
         delta_s: planned delay [s], or None for the controller's.
         obs_matching: False forces the plain observation; None keeps the controller's.
@@ -191,6 +192,16 @@ def logged_episode(params, act, n_steps, key, log_len: int):
     return mt.summary(state.counters), logs
 
 
+def _episode_fn(act_factory, log_len: int, takes_inputs: bool):
+    """``run(params, n_steps, key, inputs) -> (summary, logs)`` of one line, unjitted."""
+
+    def run(params, n_steps, key, inputs=None):
+        act = act_factory(params, inputs) if takes_inputs else act_factory(params)
+        return logged_episode(params, act, n_steps, key, log_len)
+
+    return run
+
+
 def make_runner(act_factory, log_len: int, takes_inputs: bool = False):
     """A jitted ``run(params, n_steps, key[, inputs]) -> (summary, logs)`` for one controller.
 
@@ -198,13 +209,13 @@ def make_runner(act_factory, log_len: int, takes_inputs: bool = False):
     (e.g. a profile's actions, float32 [log_len]) are an argument, so one compiled
     runner serves every trace.
     """
+    return jax.jit(_episode_fn(act_factory, log_len, takes_inputs))
 
-    @jax.jit
-    def run(params, n_steps, key, inputs=None):
-        act = act_factory(params, inputs) if takes_inputs else act_factory(params)
-        return logged_episode(params, act, n_steps, key, log_len)
 
-    return run
+def make_batch_runner(act_factory, log_len: int, takes_inputs: bool = False):
+    """:func:`make_runner` over a leading line axis of every argument (one program for
+    a whole suite: each line runs its own ``n_steps``, the batch as long as the longest)."""
+    return jax.jit(jax.vmap(_episode_fn(act_factory, log_len, takes_inputs)))
 
 
 def run_trace(runner, params, trace, seed: int, repeats: int, inputs=None) -> RunResult:
@@ -219,13 +230,43 @@ def run_trace(runner, params, trace, seed: int, repeats: int, inputs=None) -> Ru
         summary, logs = runner(params, n, key, *extra)
         jax.block_until_ready(summary)
         times.append(time.perf_counter() - t0)
+    ms = 1000.0 * statistics.median(times[1:]) / n if repeats > 0 else None
+    return _result(summary, jax.device_get(logs), n, params, ms)
+
+
+def _result(summary: dict, logs: dict, n: int, params, ms_per_sim_s) -> RunResult:
+    """One line's metrics (Python numbers) and its log cut to its ``n`` steps."""
     metrics = {k: to_python(v) for k, v in summary.items()}
-    metrics["ms_per_sim_s"] = 1000.0 * statistics.median(times[1:]) / n if repeats > 0 else None
+    metrics["ms_per_sim_s"] = ms_per_sim_s
     metrics["replayed_s"] = n * params.cfg.control_s
     warm = {k: np.asarray(v) for k, v in logs.pop("warmup").items()}
     log = {k: np.asarray(v)[:n] for k, v in logs.items()}
     log["warmup"] = warm
     return RunResult(metrics, log)
+
+
+def run_batch(runner, params: list, traces: Sequence, seed: int, inputs=None) -> list[RunResult]:
+    """Every trace in one call of a :func:`make_batch_runner` runner, untimed.
+
+    Args:
+        runner: the batch runner.
+        params: one :class:`EnvParams` per trace (the same static config).
+        traces: the traces, in the same order.
+        seed: PRNG seed, the same key for every line (as :func:`run_trace`'s).
+        inputs: per trace, the controller's inputs (``takes_inputs`` runners), or None.
+
+    Returns:
+        One :class:`RunResult` per trace (``ms_per_sim_s`` None).
+    """
+    ns = [ts.replay_steps(t.times_s, p.cfg) for t, p in zip(traces, params)]
+    keys = jnp.stack([jax.random.PRNGKey(seed)] * len(traces))
+    extra = () if inputs is None else (stack(list(inputs)),)
+    summary, logs = jax.device_get(runner(stack(params), jnp.array(ns, jnp.int32), keys, *extra))
+    out = []
+    for i, (n, p) in enumerate(zip(ns, params)):
+        one = jax.tree_util.tree_map(lambda v, i=i: v[i], (summary, logs))
+        out.append(_result(*one, n, p, None))
+    return out
 
 
 def to_python(v):
@@ -342,15 +383,26 @@ def evaluate(spec, traces: Sequence, opts: ReplayOptions = DEFAULT_OPTIONS) -> E
             f"needs {log_len}"
         )
     inputs_fn = spec.inputs(traces, log_len, opts) if spec.inputs is not None else None
-    runner = make_runner(spec.make, log_len, takes_inputs=inputs_fn is not None)
-    rows, logs = [], []
+    takes = inputs_fn is not None
     bar = tqdm(traces, desc=spec.name, disable=not opts.progress, file=sys.stderr)
+    lines = []  # (params, row extras, inputs) per trace
     for trace in bar:
         bar.set_postfix_str(trace.name)
         params = trace_params(trace, cfg, capacity, **over)
-        extra = inputs_fn(trace, params) if inputs_fn is not None else {}
-        inputs = extra.pop("inputs", None)
-        res = run_trace(runner, params, trace, opts.seed, opts.repeats, inputs)
-        rows.append(trace_row(trace, params, spec.name, opts, **res.metrics, **extra))
-        logs.append(res.log)
-    return Evaluation(rows, tables.summarise(rows), logs)
+        extra = inputs_fn(trace, params) if takes else {}
+        lines.append((params, extra, extra.pop("inputs", None)))
+    if opts.repeats > 0:  # each trace alone, timed: the one-line computation time
+        runner = make_runner(spec.make, log_len, takes_inputs=takes)
+        results = [
+            run_trace(runner, p, t, opts.seed, opts.repeats, i)
+            for t, (p, _, i) in zip(traces, lines)
+        ]
+    else:  # the whole suite in one vmapped call
+        runner = make_batch_runner(spec.make, log_len, takes_inputs=takes)
+        inputs = [i for _, _, i in lines] if takes else None
+        results = run_batch(runner, [p for p, _, _ in lines], traces, opts.seed, inputs)
+    rows = [
+        trace_row(trace, p, spec.name, opts, **res.metrics, **extra)
+        for trace, (p, extra, _), res in zip(traces, lines, results)
+    ]
+    return Evaluation(rows, tables.summarise(rows), [res.log for res in results])

@@ -61,7 +61,14 @@ def parser() -> argparse.ArgumentParser:
         f"stand when the trace starts (default {EnvConfig.warmup_s:g})",
     )
     p.add_argument("--no-obs-matching", action="store_true", help="plain observation")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per trace (median)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=0,
+        help="time each trace alone: N timed runs after the compiling one, their median in "
+        "the ms/s column (one line's computation time); 0 (default): every trace in one "
+        "vmapped batch, untimed (the same metrics)",
+    )
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
     p.add_argument("--plot", metavar="DIR", help="write a speed/inflow PNG per scenario")
     p.add_argument(
@@ -99,6 +106,9 @@ def _title(rows: list[dict], warmup_s: float) -> str:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    if args.repeats < 0:
+        print(f"error: --repeats must be >= 0, got {args.repeats}", file=sys.stderr)
+        return 2
     try:
         spec = ec.parse(args.controller)
         traces = replay.load_traces(args.trace, args.suite)

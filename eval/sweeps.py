@@ -13,9 +13,9 @@ Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
 ``cycle_s``, ``a_max``, ...: a field of :class:`packline.config.EnvParams`) or the
 warm-up ``warmup_s`` (where the boxes stand when the trace starts, the box phase);
 the grid is the product of their values. Every (grid point, trace) pair is one
-line: the lines are stacked and run ``--chunk`` at a time by one jitted, vmapped
-replay, so the whole sweep compiles once per warm-up (a static setting: it sets
-the length of the warm-up loop). A line's metrics equal those of
+line: the lines are stacked and run as one batch (or ``--chunk`` at a time) by
+one jitted, vmapped replay, so the whole sweep compiles once, the warm-up
+included (an array parameter, ``EnvParams.warmup_steps``). A line's metrics equal those of
 ``python -m eval.run`` with the same options and seed. Without ``--trace`` the
 seven validation traces shipped with the package are run. ``--by-folder`` sums
 each folder of ``--trace`` files apart (a hand-built study keeps one case per
@@ -42,7 +42,8 @@ from packline import env
 from packline import trace_scenario as ts
 from packline.config import SCENARIO_RANGES, EnvConfig
 
-# Static settings (EnvConfig fields) a sweep may vary: one compilation per value.
+# EnvConfig fields a sweep may vary, in seconds: each line runs it as an array parameter
+# (warmup_s as EnvParams.warmup_steps), so every value shares one compiled program.
 STATIC_SWEEPABLE = ("warmup_s",)
 
 
@@ -67,7 +68,7 @@ def parse_set(text: str) -> tuple[str, list[float]]:
             raise ValueError(f"--set {name}: an array of shape {jnp.shape(shape)}, not a scalar")
         raise ValueError(
             f"--set {name}: unknown machine parameter; one of {', '.join(scalars)}, "
-            f"or the static {', '.join(STATIC_SWEEPABLE)}"
+            f"or {', '.join(STATIC_SWEEPABLE)}"
         )
     try:
         out = [float(v) for v in values.split(",")]
@@ -100,7 +101,7 @@ def _reference():
 def sweepable() -> tuple[str, ...]:
     """The scalar array fields of :class:`EnvParams`: what ``--set`` may name."""
     p = _reference()
-    skip = ("cfg", "scenario")
+    skip = ("cfg", "scenario", "warmup_steps")  # the warm-up is swept as warmup_s
     fields = [f.name for f in dataclasses.fields(p) if f.name not in skip]
     return tuple(n for n in fields if jnp.ndim(getattr(p, n)) == 0)
 
@@ -129,12 +130,12 @@ def sweep(
     traces,
     points: list[dict],
     opts: replay.ReplayOptions,
-    chunk: int = 16,
+    chunk: int = 0,
 ) -> list[dict]:
     """Rows of (grid point, trace) metrics with the constraint checks.
 
-    Lines that share their static settings (the warm-up) run together; each such
-    group compiles once.
+    Every line (grid point x trace, each warm-up included) runs in one compiled,
+    vmapped program.
 
     Args:
         spec: the controller.
@@ -142,35 +143,29 @@ def sweep(
         points: grid points (:func:`grid`), each a dict of overrides.
         opts: replay options (tick, seed, the warm-up where a point does not set it,
             progress); the delays are the controller's unless a point sets them.
-        chunk: lines per compiled call.
+        chunk: lines per compiled call (0: all in one call).
 
     Raises:
         ValueError: a profile shorter than a line.
         RuntimeError: a replay that lost track of a product (an internal error).
     """
     over = {"delta_s": spec.delta_s, **spec.env_overrides}
-    groups: dict[tuple, list[int]] = {}
+    cfg, base, capacity = replay.replay_setup(traces, over, opts.dt, opts.warmup_s)
     lines, meta = [], []
     for point in points:
         static, machine = _split(point)
         warmup = static.get("warmup_s", opts.warmup_s)
-        cfg, base, capacity = replay.replay_setup(traces, over, opts.dt, warmup)
-        group = groups.setdefault(tuple(sorted(static.items())), [])
+        machine = {**base, **machine, "warmup_steps": round(warmup / cfg.control_s)}
         for trace in traces:
-            params = replay.trace_params(trace, cfg, capacity, **{**base, **machine})
-            group.append(len(lines))
+            params = replay.trace_params(trace, cfg, capacity, **machine)
             lines.append((params, ts.replay_steps(trace.times_s, params.cfg)))
             meta.append((point, trace, float(params.a_max)))
     longest = max(n for _, n in lines)
     if spec.steps is not None and spec.steps < longest:
         raise ValueError(f"{spec.name} holds {spec.steps} control steps; a line needs {longest}")
     sweeper = replay.make_sweeper(spec.make)
-    metrics: list = [None] * len(lines)
-    for members in groups.values():
-        size = max(1, min(chunk, len(members)))
-        part = [lines[i] for i in members]
-        for i, m in zip(members, replay.run_lines(sweeper, part, size, opts.seed, opts.progress)):
-            metrics[i] = m
+    size = len(lines) if chunk <= 0 else min(chunk, len(lines))
+    metrics = replay.run_lines(sweeper, lines, size, opts.seed, opts.progress)
     rows = []
     for (point, trace, a_max), m in zip(meta, metrics):
         replay.check_replayed(trace.name, m["products_detected"], len(trace))
@@ -362,7 +357,13 @@ def parser() -> argparse.ArgumentParser:
         help=f"warm-up [s], as eval.run (default {EnvConfig.warmup_s:g}; to sweep it, "
         "--set warmup_s=...)",
     )
-    p.add_argument("--chunk", type=int, default=16, help="lines per compiled call (default 16)")
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=0,
+        help="lines per compiled call (default 0: every line in one batch; a smaller "
+        "figure bounds the memory of a large grid)",
+    )
     p.add_argument(
         "--by-folder",
         action="store_true",
@@ -380,8 +381,8 @@ def _grid_of(
 ) -> tuple[list, list[dict], float]:
     """The checked ``--set`` values, their grid (one empty point without ``--set``) and
     the warm-up of the points that do not sweep it."""
-    if chunk < 1:
-        raise ValueError(f"--chunk must be >= 1, got {chunk}")
+    if chunk < 0:
+        raise ValueError(f"--chunk must be >= 0 (0: every line in one batch), got {chunk}")
     sets = [parse_set(s) for s in set_args]
     swept_warmup = any(n == "warmup_s" for n, _ in sets)
     if swept_warmup and warmup is not None:

@@ -210,6 +210,10 @@ class EnvParams:
     obs_matching: jnp.ndarray = None  # bool: observe k + gamma + delta
     nominal_rate: jnp.ndarray = None  # products/min per lane of the nominal speed
     warm_speed: jnp.ndarray = None  # m/s during warm-up; < 0: matched to warm inflow
+    # int32 [] control steps of the warm-up before t = 0 (where the boxes stand when
+    # the run starts: the box phase); cfg.warmup_s's by default, an array so that
+    # lines of several warm-ups share one compiled program (eval.sweeps)
+    warmup_steps: jnp.ndarray = None
     inflow_hi: jnp.ndarray = None  # products/min mapped to +1
     mu_prod: jnp.ndarray = None
     mu_box: jnp.ndarray = None
@@ -342,6 +346,7 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
         robot_layer=jnp.array([0, 0, 1, 1], jnp.int32),
         slots_per_layer=jnp.int32(6),
         obs_matching=jnp.bool_(True),
+        warmup_steps=jnp.int32(cfg.warmup_steps),
     )
     for k, v in overrides.items():
         if k not in values:
@@ -400,9 +405,12 @@ def _validate_infeed(params: EnvParams) -> None:
             f"number of ticks ({cfg.dt} s)"
         )
     window = cfg.inflow_window_s
-    if cfg.warmup_s + float(params.counter_lead_s) < window - 1e-6:
+    warmup_s = int(params.warmup_steps) * cfg.control_s
+    if int(params.warmup_steps) < 1:
+        raise ValueError(f"warmup_steps={int(params.warmup_steps)}: the warm-up needs a step")
+    if warmup_s + float(params.counter_lead_s) < window - 1e-6:
         raise ValueError(
-            f"warmup_s={cfg.warmup_s:g} is too short for the counter's {window:g}-s window "
+            f"warmup_s={warmup_s:g} is too short for the counter's {window:g}-s window "
             f"to be full at t = 0: the infeed starts full with "
             f"counter_lead_s={float(params.counter_lead_s):g} s of products, so the "
             f"warm-up must be at least inflow_window_s - counter_lead_s = "

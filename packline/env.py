@@ -262,35 +262,46 @@ def warm_speed(inflow: sc.InflowState, params: EnvParams) -> jnp.ndarray:
 
 def reset(key: jax.Array, params: EnvParams) -> EnvState:
     """A warm line at t = 0: :func:`reset_logged` without its log."""
-    return reset_logged(key, params)[0]
+    return _reset(key, params, 0)[0]
 
 
 def reset_logged(key: jax.Array, params: EnvParams):
     """A warm line at t = 0: a new scenario drawn from ``key``, after the warm-up.
 
-    The warm-up runs ``cfg.warmup_s`` of steady inflow at the scenario's mean rate
-    over its first minute, with the box belt at the matched speed and the delay ring
-    filled with it; what entered then is tagged and left out of every metric. The
-    infeed starts full (the detections of the warm-up's first ``counter_lead_s``),
-    and in the warm-up's last ``counter_lead_s`` the counter counts the scenario's
-    first products. The counter's window starts with the passes of the products on
-    that full infeed, so its counts are those of a running line from the first step
-    (``config.validate`` refuses a warm-up too short for the window to be full at
-    t = 0: ``warmup_s + counter_lead_s < inflow_window_s``).
+    The warm-up runs ``params.warmup_steps`` control steps of steady inflow at the
+    scenario's mean rate over its first minute, with the box belt at the matched
+    speed and the delay ring filled with it; what entered then is tagged and left
+    out of every metric. The infeed starts full (the detections of the warm-up's
+    first ``counter_lead_s``), and in the warm-up's last ``counter_lead_s`` the
+    counter counts the scenario's first products. The counter's window starts with
+    the passes of the products on that full infeed, so its counts are those of a
+    running line from the first step (``config.validate`` refuses a warm-up too
+    short for the window to be full at t = 0: ``warmup_s + counter_lead_s <
+    inflow_window_s``).
 
     A start-up episode (``scenario.startup_prob``, :func:`packline.scenarios.episode_kind`)
     starts empty instead: the warm-up has no inflow (no product on the belts or the
     infeed at t = 0), its box belt runs at rest or at the nominal speed (half each),
     and the inflow ramps up from zero, passing the counter from t = 0.
 
+    The warm-up's length is ``params.warmup_steps`` (an array: lines of several
+    warm-ups run in one program); its log holds ``cfg.warmup_steps`` rows, the
+    first of them (rows past a shorter warm-up stay zero).
+
     Returns:
         (state, log): the line at t = 0 and the warm-up's steps as :func:`advance`
         logs them, each leaf with a leading axis of ``cfg.warmup_steps``.
     """
+    return _reset(key, params, params.cfg.warmup_steps)
+
+
+def _reset(key: jax.Array, params: EnvParams, log_rows: int):
+    """:func:`reset_logged`, its log ``log_rows`` long (0: no log)."""
     cfg = params.cfg
     tk = ticks(params)
+    n_warm = params.warmup_steps
     k_scen, k_state = jax.random.split(key)
-    first_tick = -cfg.warmup_steps * cfg.ticks_per_step
+    first_tick = -n_warm * cfg.ticks_per_step
     inflow, counted = sc.fill_infeed(sc.draw(k_scen, params), first_tick, tk.lead, params)
     kind = sc.episode_kind(inflow.seed, params)
     v_start = jnp.clip(
@@ -299,7 +310,7 @@ def reset_logged(key: jax.Array, params: EnvParams):
     v0 = jnp.where(kind.startup, v_start, warm_speed(inflow, params))
     state = EnvState(
         key=k_state,
-        step=jnp.int32(-cfg.warmup_steps),
+        step=-n_warm,
         travel=jnp.float32(0.0),
         v=v0,
         v_prev=v0,
@@ -315,12 +326,17 @@ def reset_logged(key: jax.Array, params: EnvParams):
         history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
         counters=mt.init().replace(counted=counted, infeed_overflow=inflow.infeed.dropped),
     )
+    shapes = jax.eval_shape(lambda s: advance(s, v0, params, tk)[2], state)
+    log = jax.tree_util.tree_map(lambda a: jnp.zeros((log_rows,) + a.shape, a.dtype), shapes)
 
-    def warm_step(s, _):
-        s, _, log = advance(s, v0, params, tk)
+    def warm_step(i, carry):
+        s, log = carry
+        s, _, row = advance(s, v0, params, tk)
+        if log_rows:
+            log = jax.tree_util.tree_map(lambda b, r: b.at[i].set(r, mode="drop"), log, row)
         return s, log
 
-    return jax.lax.scan(warm_step, state, None, length=cfg.warmup_steps)
+    return jax.lax.fori_loop(0, n_warm, warm_step, (state, log))
 
 
 def step(state: EnvState, action, params: EnvParams):

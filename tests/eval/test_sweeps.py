@@ -61,16 +61,17 @@ def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
     cfg = EnvConfig()
     capacity = ts.trace_capacity(80)
     lines = []
-    for d in (0.0, 8.0):
+    for d, warm in ((0.0, 60), (8.0, 60), (8.0, 63)):
         for t in traces:
-            p = replay.trace_params(t, cfg, capacity, delta_s=d)
+            p = replay.trace_params(t, cfg, capacity, delta_s=d, warmup_steps=warm)
             lines.append((p, ts.replay_steps(t.times_s, p.cfg)))
     sweeper = replay.make_sweeper(spec.make)
-    chunked = replay.run_lines(sweeper, lines, 3, 0, False)  # 2 calls, the last padded
-    alone = [replay.run_lines(sweeper, [line], 3, 0, False)[0] for line in lines]  # padded twice
+    chunked = replay.run_lines(sweeper, lines, 4, 0, False)  # 2 calls, the last padded
+    alone = [replay.run_lines(sweeper, [line], 4, 0, False)[0] for line in lines]  # padded
     assert chunked == alone
     assert chunked[0] != chunked[2]  # the delays differ, so do the results
-    assert sweeper._cache_size() == 1
+    assert chunked[2] != chunked[4]  # so do the warm-ups (the box phase)
+    assert sweeper._cache_size() == 1  # one program for every delay and warm-up
 
 
 def test_a_box_phase_sweep_equals_eval_run_at_each_warmup_and_adds_up(tmp_path, capsys):
@@ -157,7 +158,7 @@ def test_cli_prints_the_grid_writes_json_and_plot(tmp_path, capsys):
     [
         (["--set", "delta_s=0", "--set", "gamma_s=0.5"], "whole number of control steps"),
         (["--set", "delta_s=0.5"], "whole number of control steps"),
-        (["--set", "delta_s=8", "--chunk", "0"], "--chunk"),
+        (["--set", "delta_s=8", "--chunk", "-1"], "--chunk"),
         (["--set", "delta_s=8", "--controller", "pid"], "unknown controller"),
     ],
 )

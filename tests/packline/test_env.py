@@ -112,6 +112,27 @@ def test_action_handling(params):
     assert int(s3.counters.actions_nonfinite) == 2
 
 
+def test_the_warm_up_as_an_array_gives_the_static_one():
+    """``warmup_steps`` sets the warm-up in one program for every length: a line warmed
+    13 steps equals, bit for bit, one whose config says 13 s, and a batch mixes lengths."""
+    key = jax.random.PRNGKey(3)
+    reset = jax.jit(env.reset)
+    short, longer = env.make_params(CFG), env.make_params(CFG, warmup_steps=13)
+    want = reset(key, env.make_params(EnvConfig(warmup_s=13.0, history=5)))
+    chex.assert_trees_all_equal(reset(key, longer), want)
+    assert int(want.step) == 0 and reset._cache_size() == 2  # the config is static
+    both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), short, longer)
+    batch = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))(key, both)
+    # Batched parameters round some float ops of the generator differently (as in
+    # test_vmap_equals_loop); the counts are exact.
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[1], batch), want)
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[0], batch), reset(key, short))
+    warm_boxes = batch.counters.boxes_entered[:, 1]  # tag 1: entered in the warm-up
+    assert int(warm_boxes[1]) > int(warm_boxes[0])
+    with pytest.raises(ValueError, match="needs a step"):
+        env.make_params(CFG, warmup_steps=0)
+
+
 def test_bad_params_refused():
     with pytest.raises(ValueError, match="gamma \\+ delta"):
         env.make_params(delta_s=0.5)
