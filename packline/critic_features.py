@@ -17,7 +17,8 @@ the future. Features, float32 [feature_count(cfg)], roughly in [-1, 1] or small 
   newest is the one chosen at k - 1; later steps repeat it, as the machine plans);
 - per lane and second for the next FUTURE_S seconds: the scenario's rate
   (products/min, normalised) and whether the lane is stopped; the products held
-  back by a stoppage (2 x FUTURE_S x 2 + 2). Zero when replaying a trace.
+  back by a stoppage (2 x FUTURE_S x 2 + 2). Zero when replaying a trace, or a
+  window of a recording in training (their future is not the generator's).
 """
 
 from __future__ import annotations
@@ -86,7 +87,10 @@ def _future_inflow(inflow: sc.InflowState, tick, params: EnvParams) -> jnp.ndarr
         axis=-1,
     ).astype(jnp.float32)
     out = jnp.concatenate([rate.reshape(-1), stopped.reshape(-1), inflow.backlog / 10.0])
-    return jnp.where(params.scenario.use_trace, 0.0, out)
+    # A replayed trace, or a training episode replaying a recording's window, has no
+    # generator future: the generator's rates and stops are not what comes.
+    replayed = params.scenario.use_trace | sc.episode_kind(inflow.seed, params).use_rec
+    return jnp.where(replayed, 0.0, out)
 
 
 def state_features(state, delay_steps, params: EnvParams) -> jnp.ndarray:

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from packline import critic_features as pv
 from packline import env as penv
 from packline import scenarios as sc
 from packline import tracegen
@@ -130,3 +131,18 @@ def test_brief_training_replays_the_windows_and_truncates_a_short_recording(tmp_
     lead = round(float(params.counter_lead_s) / params.cfg.dt)
     counted = np.count_nonzero(ticks < 6 * params.cfg.ticks_per_step + lead)
     assert (np.asarray(es.inflow.count).sum(axis=1) == counted).all()
+
+
+def test_the_critic_sees_no_generator_future_in_an_episode_of_a_recording(tmp_path):
+    """The privileged critic's coming-inflow block is the generator's; a recording's
+    window is not generated, so the block is zero there (as for a replayed trace)."""
+    _write(tmp_path, "long", *_recording(3, 700.0, stop_s=10.0, stop_at_s=150.0, catchup=1.2))
+    p, _ = recordings.with_recordings(make_params(episode_s=200.0), tmp_path, 1.0)
+    generated = p.replace(scenario=p.scenario.replace(rec_fraction=jnp.float32(0.0)))
+    reset, extra = jax.jit(penv.reset), jax.jit(penv.critic_extra)
+    n = 4 * pv.FUTURE_S + 2
+    key = jax.random.PRNGKey(0)
+    from_rec = np.asarray(extra(reset(key, p), p))[-n:]
+    from_gen = np.asarray(extra(reset(key, generated), generated))[-n:]
+    assert (from_rec == 0.0).all()
+    assert (from_gen != 0.0).any()  # the generator's rates are shown
