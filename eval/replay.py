@@ -46,8 +46,10 @@ class ReplayOptions:
         dt: simulation tick [s].
         seed: PRNG seed (jitter, warm-up).
         warmup_s: steady warm-up before t = 0 [s] (whole control steps).
-        repeats: timed runs per trace after the compiling one, each trace alone (0:
-            every trace in one vmapped call, untimed).
+        repeats: timed runs per trace after the compiling one (0: run once, no time).
+        batch: every trace in one vmapped call (untimed: ``repeats`` must be 0). The
+            same metrics; on a CPU its heavier compilation outweighs the faster run
+            for a suite of seven (``docs/guide.md``), on an accelerator it wins.
         gamma_s: control delay [s], or None for the controller's.
         delta_s: planned delay [s], or None for the controller's.
         obs_matching: False forces the plain observation; None keeps the controller's.
@@ -62,6 +64,11 @@ class ReplayOptions:
     delta_s: float | None = None
     obs_matching: bool | None = None
     progress: bool = False
+    batch: bool = False
+
+    def __post_init__(self):
+        if self.batch and self.repeats > 0:
+            raise ValueError("a batch of traces is untimed: give repeats=0 with batch")
 
 
 DEFAULT_OPTIONS = ReplayOptions()
@@ -391,16 +398,16 @@ def evaluate(spec, traces: Sequence, opts: ReplayOptions = DEFAULT_OPTIONS) -> E
         params = trace_params(trace, cfg, capacity, **over)
         extra = inputs_fn(trace, params) if takes else {}
         lines.append((params, extra, extra.pop("inputs", None)))
-    if opts.repeats > 0:  # each trace alone, timed: the one-line computation time
+    if opts.batch:  # the whole suite in one vmapped call
+        runner = make_batch_runner(spec.make, log_len, takes_inputs=takes)
+        inputs = [i for _, _, i in lines] if takes else None
+        results = run_batch(runner, [p for p, _, _ in lines], traces, opts.seed, inputs)
+    else:  # each trace alone (timed with repeats: the one-line computation time)
         runner = make_runner(spec.make, log_len, takes_inputs=takes)
         results = [
             run_trace(runner, p, t, opts.seed, opts.repeats, i)
             for t, (p, _, i) in zip(traces, lines)
         ]
-    else:  # the whole suite in one vmapped call
-        runner = make_batch_runner(spec.make, log_len, takes_inputs=takes)
-        inputs = [i for _, _, i in lines] if takes else None
-        results = run_batch(runner, [p for p, _, _ in lines], traces, opts.seed, inputs)
     rows = [
         trace_row(trace, p, spec.name, opts, **res.metrics, **extra)
         for trace, (p, extra, _), res in zip(traces, lines, results)

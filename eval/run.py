@@ -5,7 +5,7 @@ Usage:
                                      | rl[:PATH] | oracle[:LEAD[:FACTOR]] | profile:FILE
                                      | bound[:GENERATIONS[:POPULATION]]}
         [--trace FILE ... | --suite {validation,stoppages}] [--gamma S] [--delta S] [--dt S]
-        [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--log DIR] [--repeats N]
+        [--seed N] [--warmup S] [--json OUT] [--plot DIR] [--log DIR] [--repeats N | --batch]
         [--no-obs-matching]
 
 Without ``--trace`` the seven validation traces shipped with the package are run
@@ -64,10 +64,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--repeats",
         type=int,
-        default=0,
-        help="time each trace alone: N timed runs after the compiling one, their median in "
-        "the ms/s column (one line's computation time); 0 (default): every trace in one "
-        "vmapped batch, untimed (the same metrics)",
+        default=None,
+        help="timed runs per trace after the compiling one, their median in the ms/s column "
+        "(one line's computation time; default 3, 0: run once, untimed)",
+    )
+    p.add_argument(
+        "--batch",
+        action="store_true",
+        help="replay every trace in one vmapped call (untimed, the same metrics; on a CPU "
+        "its heavier compilation costs more than it saves on seven traces, on an "
+        "accelerator it wins)",
     )
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
     p.add_argument("--plot", metavar="DIR", help="write a speed/inflow PNG per scenario")
@@ -92,6 +98,7 @@ def options(args: argparse.Namespace) -> replay.ReplayOptions:
         delta_s=args.delta,
         obs_matching=False if args.no_obs_matching else None,
         progress=not args.no_progress,
+        batch=args.batch,
     )
 
 
@@ -106,9 +113,13 @@ def _title(rows: list[dict], warmup_s: float) -> str:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    if args.repeats < 0:
+    if args.repeats is not None and args.repeats < 0:
         print(f"error: --repeats must be >= 0, got {args.repeats}", file=sys.stderr)
         return 2
+    if args.batch and args.repeats:
+        print("error: --batch replays untimed: not both --batch and --repeats", file=sys.stderr)
+        return 2
+    args.repeats = (0 if args.batch else 3) if args.repeats is None else args.repeats
     try:
         spec = ec.parse(args.controller)
         traces = replay.load_traces(args.trace, args.suite)

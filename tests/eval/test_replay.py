@@ -1,9 +1,11 @@
 """eval.replay: a suite in one vmapped batch gives each trace's one-by-one replay."""
 
 import numpy as np
+import pytest
 
 from eval import controller_specs as ec
 from eval import replay
+from eval import run as er
 from packline import traces as tr
 
 
@@ -27,7 +29,7 @@ def _traces(tmp_path):
 def test_a_batched_suite_equals_each_trace_alone(tmp_path):
     traces = _traces(tmp_path)
     spec = ec.parse("feedforward")
-    batch = replay.evaluate(spec, traces, replay.ReplayOptions(repeats=0))
+    batch = replay.evaluate(spec, traces, replay.ReplayOptions(batch=True))
     alone = replay.evaluate(spec, traces, replay.ReplayOptions(repeats=1))
     assert [r["replayed_s"] for r in batch.rows] == [30.0, 45.0]
     for b, a in zip(batch.rows, alone.rows):
@@ -45,3 +47,12 @@ def test_a_batched_suite_equals_each_trace_alone(tmp_path):
                 np.testing.assert_array_equal(b[key], a[key], err_msg=key)
     # The stop makes the traces differ, so the batch did not repeat one line.
     assert batch.rows[0]["products_detected"] != batch.rows[1]["products_detected"]
+
+
+def test_a_batch_is_untimed(tmp_path, capsys):
+    with pytest.raises(ValueError, match="untimed"):
+        replay.ReplayOptions(batch=True, repeats=2)
+    path = str(tmp_path / "t.csv")
+    (tmp_path / "t.csv").write_text("time_s,lane\n0.1,0\n")
+    assert er.main(["--trace", path, "--batch", "--repeats", "2", "--no-progress"]) == 2
+    assert "not both" in capsys.readouterr().err
