@@ -256,8 +256,27 @@ def _write_generated(args: argparse.Namespace) -> int:
     return 0
 
 
+HAND_BUILT = ("stop_s", "seeds", "rate", "cv", "duration", "stop_at", "stop_lane", "catchup")
+
+
+def _mixed_modes(args: argparse.Namespace) -> str | None:
+    """What is wrong when flags of the two kinds of trace are mixed, or None."""
+    default = parser().parse_args(["--out", "-"])
+    given = [n for n in HAND_BUILT if getattr(args, n) != getattr(default, n)]
+    if args.generator is not None and given:
+        flags = ", ".join("--" + n.replace("_", "-") for n in given)
+        return f"--generator writes the generator's scenarios; {flags} shape hand-built traces"
+    if args.generator is None and args.durations != default.durations:
+        return "--durations sets the lengths of --generator's traces; give --duration instead"
+    return None
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    mixed = _mixed_modes(args)
+    if mixed:
+        print(f"error: {mixed}", file=sys.stderr)
+        return 2
     if args.generator is not None:
         try:
             return _write_generated(args)

@@ -131,3 +131,17 @@ def test_generator_traces_are_the_generators_scenarios_and_round_trip(tmp_path, 
     assert len(first) > 2 * 40 * 100 / 60  # both lanes at over 100 products/min
     assert tg.main(["--out", str(out), "--generator", "7", "--durations", "0"]) == 2
     assert "durations must be positive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--generator", "7", "--stop-s", "5"], "--stop-s shape hand-built traces"),
+        (["--generator", "7", "--seeds", "2", "--rate", "100"], "--seeds, --rate"),
+        (["--durations", "40"], "give --duration instead"),
+    ],
+)
+def test_flags_of_the_two_kinds_of_trace_are_not_mixed(tmp_path, capsys, argv, needle):
+    assert tg.main(["--out", str(tmp_path / "x"), *argv]) == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # nothing written
