@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Issue 27, item 5 (results/stops_study.md): two policies trained with stops and
+# Issue 27, item 5 (results/stops_study.md): four policies trained with stops and
 # start-ups in their scenario mix, judged over five box phases on the validation set,
 # the stop set and an unseen set of the validation kind (seven generator scenarios of
 # the validation set's lengths, seed 20261217, fixed before any training and never
-# selected on), against the shipped policy and counterff. About 30 min of training and
-# 40 of sweeps on 2 cores. Usage: bash results/stops_study.sh
+# selected on), against the shipped policy and counterff. About 60 min of training and
+# 10 of sweeps on 2 cores (each sweep one batched call since 2026-12-18). Usage: bash results/stops_study.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 UNSEEN=runs/unseen_validation_kind
@@ -31,3 +31,12 @@ sweep unseen --controller "$A" "$SHIPPED" counterff --trace "$UNSEEN"/*.csv
 sweep b_validation --controller "$B"
 sweep b_stoppages --controller "$B" --suite stoppages
 sweep b_unseen --controller "$B" --trace "$UNSEEN"/*.csv
+# 2026-12-18: between A and B, and B with a dearer speed change (results/stops_study.md).
+train runs/stops_c --stop-prob 0.25 "${MIX[@]}" --mu-partial 10
+train runs/stops_d --stop-prob 0.25 "${MIX[@]}" --mu-partial 20 --zeta 10
+for run in c d; do
+    P=rl:runs/stops_$run/policy.msgpack
+    sweep ${run}_validation --controller "$P"
+    sweep ${run}_stoppages --controller "$P" --suite stoppages
+    sweep ${run}_unseen --controller "$P" --trace "$UNSEEN"/*.csv
+done
