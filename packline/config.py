@@ -219,6 +219,7 @@ class EnvParams:
     mu_box: jnp.ndarray = None
     mu_partial: jnp.ndarray = None
     zeta: jnp.ndarray = None
+    mu_accel: jnp.ndarray = None  # per m/s of a command change over a_max x dk (0: the spec's)
     episode_s: jnp.ndarray = None  # episode length (truncation)
 
     @property
@@ -309,6 +310,7 @@ _FLOAT_FIELDS = dict(
     mu_box=5.0,
     mu_partial=5.0,
     zeta=20.0,
+    mu_accel=0.0,
     episode_s=1800.0,
 )
 

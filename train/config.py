@@ -22,6 +22,8 @@ TRAINING_ONLY_KEYS = ("event_prob", "stop_prob", "dt")
 # Options of the training scenarios added later (issue 27): passed to make_params only
 # when set, so an env without them (and every default run) builds the params it did.
 SCENARIO_OPTION_KEYS = ("stop_max_s", "both_stop_prob", "surge_lo", "surge_hi", "startup_prob")
+# Reward weights added later, passed to make_params only when set (as above).
+LATE_REWARD_KEYS = ("mu_accel",)
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -43,6 +45,7 @@ _LATE_DEFAULTS = {
     "startup_prob": 0.0,
     "train_traces": "",
     "trace_fraction": 0.0,
+    "mu_accel": 0.0,
 }
 # What a config written before an option existed meant by its absence: policies trained
 # before the infeed counter read the vision's detections. (The scenario options of
@@ -85,6 +88,9 @@ _HELP = {
     "mu_box": "reward weight of a lost empty box",
     "mu_partial": "reward weight of a lost partly filled box",
     "zeta": "reward weight of |v_B[k] - v_B[k-1]| [per m/s]",
+    "mu_accel": "reward weight of a command change beyond a_max x dk, per m/s over it (a "
+    "hinge that sees the acceleration limit, which the zeta term does not; not the spec's "
+    "reward: 0)",
     "seed": "PRNG seed (same seed -> same metrics on CPU)",
     "num_envs": "parallel lines",
     "rollout_len": "env steps per line per update",
@@ -130,7 +136,8 @@ class PPOConfig:
     Attributes:
         gamma_s, delta_s, obs_matching, history, inflow_window_s, episode_s:
             environment options, passed to `env.make_params`.
-        mu_prod, mu_box, mu_partial, zeta: reward weights of the training line.
+        mu_prod, mu_box, mu_partial, zeta, mu_accel: reward weights of the training line
+            (mu_accel, a hinge on the acceleration limit, is not the spec's: 0 by default).
         inflow_source: what the inflow features count, "counter" or "vision".
         event_prob: how often the randomised training scenarios dip and pause.
         stop_prob: how often they stop (with a catch-up); 0 by default.
@@ -197,6 +204,7 @@ class PPOConfig:
     mu_box: float = 5.0
     mu_partial: float = 5.0
     zeta: float = 5.0
+    mu_accel: float = 0.0
     # Run.
     seed: int = 0
     num_envs: int = 256
@@ -275,7 +283,7 @@ class PPOConfig:
         """Keyword arguments for `env.make_params`."""
         keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *TRAINING_ONLY_KEYS, "episode_s")
         out = {k: getattr(self, k) for k in keys}
-        for k in SCENARIO_OPTION_KEYS:
+        for k in (*SCENARIO_OPTION_KEYS, *LATE_REWARD_KEYS):
             if getattr(self, k) != _LATE_DEFAULTS[k]:
                 out[k] = getattr(self, k)
         return out

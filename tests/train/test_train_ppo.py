@@ -515,3 +515,13 @@ def test_lines_sharded_over_two_cpu_devices():
         timeout=300,
     )
     assert "SHARDED_OK" in out.stdout, out.stderr[-3000:]
+
+
+def test_the_hinge_is_a_late_option_of_the_trainer():
+    assert "mu_accel" not in PPOConfig().to_dict()  # a default policy file is unchanged
+    assert "mu_accel" not in PPOConfig().env_kwargs
+    cfg = PPOConfig(mu_accel=50.0)
+    assert cfg.to_dict()["mu_accel"] == 50.0 and cfg.env_kwargs["mu_accel"] == 50.0
+    from packline import env as penv
+
+    assert float(penv.make_params(**cfg.env_kwargs).mu_accel) == 50.0
