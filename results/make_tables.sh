@@ -38,6 +38,9 @@ run validation_bound --controller bound --log runs/bound_log
 python -m eval.compare "$OUT/validation_bound.json" "$OUT/validation_rl.json" \
     "$OUT/validation_counterff.json" "$OUT/validation_oracle.json" "$OUT/validation_baseline.json" \
     --json "$OUT/compare_validation.json" | tee "$OUT/compare_validation.txt"
+# The bound on the stop set, its generations doubled until no trace moves (about 36 min
+# on 2 cores), and the compare table on it (results/compare_stoppages.txt).
+bash results/stops_bound.sh 8 16 32
 # The paper's figure on one trace, with the bound's profile replayed.
 python -m eval.plots scenario_7 --no-progress --out "$OUT/plots/figure_scenario_7.png" \
     --controller "rl:$RL" baseline counterff profile:runs/bound_log/scenario_7.profile.csv
