@@ -31,10 +31,12 @@ sweep unseen --controller "$A" "$SHIPPED" counterff --trace "$UNSEEN"/*.csv
 sweep b_validation --controller "$B"
 sweep b_stoppages --controller "$B" --suite stoppages
 sweep b_unseen --controller "$B" --trace "$UNSEEN"/*.csv
-# 2026-12-18: between A and B, and B with a dearer speed change (results/stops_study.md).
+# 2026-12-18: between A and B, B with a dearer speed change, and that with the hinge on
+# the acceleration limit (results/stops_study.md).
 train runs/stops_c --stop-prob 0.25 "${MIX[@]}" --mu-partial 10
 train runs/stops_d --stop-prob 0.25 "${MIX[@]}" --mu-partial 20 --zeta 10
-for run in c d; do
+train runs/stops_f --stop-prob 0.25 "${MIX[@]}" --mu-partial 20 --zeta 10 --mu-accel 200
+for run in c d f; do
     P=rl:runs/stops_$run/policy.msgpack
     sweep ${run}_validation --controller "$P"
     sweep ${run}_stoppages --controller "$P" --suite stoppages
