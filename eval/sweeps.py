@@ -151,6 +151,7 @@ def sweep(
     """
     over = {"delta_s": spec.delta_s, **spec.env_overrides}
     cfg, base, capacity = replay.replay_setup(traces, over, opts.dt, opts.warmup_s)
+    cfg = dataclasses.replace(cfg, warmup_array=True)  # every phase in one program
     lines, meta = [], []
     for point in points:
         static, machine = _split(point)

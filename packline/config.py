@@ -49,6 +49,10 @@ class EnvConfig:
         inflow_source: what the agent's inflow features count: ``"counter"`` (the
             infeed counter, ``counter_lead_s`` ahead of the vision; the spec) or
             ``"vision"`` (the detections, the paper's literal features; an ablation).
+        warmup_array: the warm-up's length is ``EnvParams.warmup_steps`` (an array:
+            lines of several warm-ups share one program, ``eval.sweeps``) instead of
+            ``warmup_s`` (a static loop, the default: the program the shipped
+            policies were trained with, bit for bit). Both give the same line.
     """
 
     dt: float = 0.05
@@ -66,6 +70,7 @@ class EnvConfig:
     scenario_events: int = 8
     infeed_capacity: int = 32
     inflow_source: str = "counter"
+    warmup_array: bool = False
 
     def __post_init__(self):
         if self.inflow_source not in INFLOW_SOURCES:
@@ -410,6 +415,11 @@ def _validate_infeed(params: EnvParams) -> None:
     warmup_s = int(params.warmup_steps) * cfg.control_s
     if int(params.warmup_steps) < 1:
         raise ValueError(f"warmup_steps={int(params.warmup_steps)}: the warm-up needs a step")
+    if not cfg.warmup_array and int(params.warmup_steps) != cfg.warmup_steps:
+        raise ValueError(
+            f"warmup_steps={int(params.warmup_steps)} differs from warmup_s={cfg.warmup_s:g}: "
+            "an array warm-up needs EnvConfig(warmup_array=True)"
+        )
     if warmup_s + float(params.counter_lead_s) < window - 1e-6:
         raise ValueError(
             f"warmup_s={warmup_s:g} is too short for the counter's {window:g}-s window "

@@ -284,9 +284,10 @@ def reset_logged(key: jax.Array, params: EnvParams):
     infeed at t = 0), its box belt runs at rest or at the nominal speed (half each),
     and the inflow ramps up from zero, passing the counter from t = 0.
 
-    The warm-up's length is ``params.warmup_steps`` (an array: lines of several
-    warm-ups run in one program); its log holds ``cfg.warmup_steps`` rows, the
-    first of them (rows past a shorter warm-up stay zero).
+    With ``cfg.warmup_array`` the warm-up's length is ``params.warmup_steps`` (an
+    array: lines of several warm-ups run in one program) and its log holds
+    ``cfg.warmup_steps`` rows, the first of them (rows past a shorter warm-up stay
+    zero); otherwise it is ``cfg.warmup_steps``, a static loop.
 
     Returns:
         (state, log): the line at t = 0 and the warm-up's steps as :func:`advance`
@@ -299,7 +300,7 @@ def _reset(key: jax.Array, params: EnvParams, log_rows: int):
     """:func:`reset_logged`, its log ``log_rows`` long (0: no log)."""
     cfg = params.cfg
     tk = ticks(params)
-    n_warm = params.warmup_steps
+    n_warm = params.warmup_steps if cfg.warmup_array else cfg.warmup_steps
     k_scen, k_state = jax.random.split(key)
     first_tick = -n_warm * cfg.ticks_per_step
     inflow, counted = sc.fill_infeed(sc.draw(k_scen, params), first_tick, tk.lead, params)
@@ -310,7 +311,7 @@ def _reset(key: jax.Array, params: EnvParams, log_rows: int):
     v0 = jnp.where(kind.startup, v_start, warm_speed(inflow, params))
     state = EnvState(
         key=k_state,
-        step=-n_warm,
+        step=jnp.int32(-n_warm),
         travel=jnp.float32(0.0),
         v=v0,
         v_prev=v0,
@@ -326,6 +327,13 @@ def _reset(key: jax.Array, params: EnvParams, log_rows: int):
         history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
         counters=mt.init().replace(counted=counted, infeed_overflow=inflow.infeed.dropped),
     )
+    if not cfg.warmup_array:  # the static loop the shipped policies trained with
+
+        def warm_scan(s, _):
+            s, _, row = advance(s, v0, params, tk)
+            return s, row
+
+        return jax.lax.scan(warm_scan, state, None, length=cfg.warmup_steps)
     shapes = jax.eval_shape(lambda s: advance(s, v0, params, tk)[2], state)
     log = jax.tree_util.tree_map(lambda a: jnp.zeros((log_rows,) + a.shape, a.dtype), shapes)
 

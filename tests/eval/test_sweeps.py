@@ -58,7 +58,7 @@ def test_a_swept_line_equals_its_single_replay(tmp_path):
 def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
     traces = _traces(tmp_path)
     spec = ec.parse("constant:0.13")
-    cfg = EnvConfig()
+    cfg = EnvConfig(warmup_array=True)
     capacity = ts.trace_capacity(80)
     lines = []
     for d, warm in ((0.0, 60), (8.0, 60), (8.0, 63)):

@@ -1,5 +1,7 @@
 """The env API: jit equals eager, vmap equals a loop, no retracing, determinism."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -113,11 +115,13 @@ def test_action_handling(params):
 
 
 def test_the_warm_up_as_an_array_gives_the_static_one():
-    """``warmup_steps`` sets the warm-up in one program for every length: a line warmed
-    13 steps equals, bit for bit, one whose config says 13 s, and a batch mixes lengths."""
+    """With ``warmup_array``, ``warmup_steps`` sets the warm-up in one program for every
+    length: a line warmed 13 steps equals, bit for bit, the static loop of a config that
+    says 13 s, and a batch mixes lengths."""
     key = jax.random.PRNGKey(3)
     reset = jax.jit(env.reset)
-    short, longer = env.make_params(CFG), env.make_params(CFG, warmup_steps=13)
+    cfg = dataclasses.replace(CFG, warmup_array=True)
+    short, longer = env.make_params(cfg), env.make_params(cfg, warmup_steps=13)
     want = reset(key, env.make_params(EnvConfig(warmup_s=13.0, history=5)))
     chex.assert_trees_all_equal(reset(key, longer), want)
     assert int(want.step) == 0 and reset._cache_size() == 2  # the config is static
@@ -130,7 +134,9 @@ def test_the_warm_up_as_an_array_gives_the_static_one():
     warm_boxes = batch.counters.boxes_entered[:, 1]  # tag 1: entered in the warm-up
     assert int(warm_boxes[1]) > int(warm_boxes[0])
     with pytest.raises(ValueError, match="needs a step"):
-        env.make_params(CFG, warmup_steps=0)
+        env.make_params(cfg, warmup_steps=0)
+    with pytest.raises(ValueError, match="warmup_array=True"):
+        env.make_params(CFG, warmup_steps=13)  # the static loop cannot run it
 
 
 def test_bad_params_refused():
