@@ -391,23 +391,20 @@ def evaluate(spec, traces: Sequence, opts: ReplayOptions = DEFAULT_OPTIONS) -> E
         )
     inputs_fn = spec.inputs(traces, log_len, opts) if spec.inputs is not None else None
     takes = inputs_fn is not None
+    make = make_batch_runner if opts.batch else make_runner
+    runner = make(spec.make, log_len, takes_inputs=takes)
     bar = tqdm(traces, desc=spec.name, disable=not opts.progress, file=sys.stderr)
-    lines = []  # (params, row extras, inputs) per trace
+    lines, results = [], []  # (params, row extras, inputs) and the result, per trace
     for trace in bar:
         bar.set_postfix_str(trace.name)
         params = trace_params(trace, cfg, capacity, **over)
         extra = inputs_fn(trace, params) if takes else {}
         lines.append((params, extra, extra.pop("inputs", None)))
+        if not opts.batch:  # each trace alone (timed with repeats: one line's time)
+            results.append(run_trace(runner, params, trace, opts.seed, opts.repeats, lines[-1][2]))
     if opts.batch:  # the whole suite in one vmapped call
-        runner = make_batch_runner(spec.make, log_len, takes_inputs=takes)
         inputs = [i for _, _, i in lines] if takes else None
         results = run_batch(runner, [p for p, _, _ in lines], traces, opts.seed, inputs)
-    else:  # each trace alone (timed with repeats: the one-line computation time)
-        runner = make_runner(spec.make, log_len, takes_inputs=takes)
-        results = [
-            run_trace(runner, p, t, opts.seed, opts.repeats, i)
-            for t, (p, _, i) in zip(traces, lines)
-        ]
     rows = [
         trace_row(trace, p, spec.name, opts, **res.metrics, **extra)
         for trace, (p, extra, _), res in zip(traces, lines, results)
