@@ -156,7 +156,8 @@ def sweep(
     for point in points:
         static, machine = _split(point)
         warmup = static.get("warmup_s", opts.warmup_s)
-        machine = {**base, **machine, "warmup_steps": round(warmup / cfg.control_s)}
+        steps = dataclasses.replace(cfg, warmup_s=warmup).warmup_steps  # the config's rule
+        machine = {**base, **machine, "warmup_steps": steps}
         for trace in traces:
             params = replay.trace_params(trace, cfg, capacity, **machine)
             lines.append((params, ts.replay_steps(trace.times_s, params.cfg)))
