@@ -134,7 +134,18 @@ def sample_action(
         action: float32 [..., A] raw samples (the env clips them to [-1, 1]).
         log_prob: float32 [...] log densities of the raw samples.
     """
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return action_from_noise(jax.random.normal(key, mean.shape, mean.dtype), mean, log_std)
+
+
+def action_from_noise(
+    noise: jnp.ndarray, mean: jnp.ndarray, log_std: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """`sample_action` with its standard normal draws given: float32 noise [..., A].
+
+    Returns:
+        (raw actions float32 [..., A], their log densities float32 [...]).
+    """
+    action = mean + jnp.exp(log_std) * noise
     return action, gaussian_log_prob(action, mean, log_std)
 
 

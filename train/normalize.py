@@ -46,10 +46,11 @@ def update_norm(norm: RunningNorm, batch: jnp.ndarray) -> RunningNorm:
     Returns:
         Updated statistics; equal to the moments of all samples seen so far.
     """
-    x = batch.reshape(-1, batch.shape[-1]).astype(jnp.float32)
-    n_b = jnp.float32(x.shape[0])
-    mean_b = jnp.mean(x, axis=0)
-    m2_b = jnp.sum(jnp.square(x - mean_b), axis=0)
+    x = batch.astype(jnp.float32)
+    axes = tuple(range(x.ndim - 1))  # reduced in place: no reshape that would gather a
+    n_b = jnp.float32(x.size // x.shape[-1])  # batch sharded on one of its sample axes
+    mean_b = jnp.mean(x, axis=axes)
+    m2_b = jnp.sum(jnp.square(x - mean_b), axis=axes)
     n = norm.count + n_b
     delta = mean_b - norm.mean
     mean = norm.mean + delta * (n_b / n)

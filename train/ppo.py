@@ -42,14 +42,22 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from train import checkpoint, distributed, losses, networks, policy, recordings
 from train.config import PPOConfig, add_config_args, config_from_args
 from train.logger import MetricsLogger
 from train.normalize import RunningNorm, init_norm, update_norm
-from train.rollout import Batch, RolloutState, init_rollout_state, rollout
+from train.rollout import (
+    LINE_AXIS,
+    Batch,
+    RolloutState,
+    block_rows,
+    init_rollout_state,
+    line_mesh,
+    rollout,
+)
 
 DEFAULT_ENV = "packline.env"
 
@@ -171,12 +179,18 @@ def init_train_state(config: PPOConfig, env, env_params) -> TrainState:
     )
 
 
-def minibatch_update(carry, minibatch: Batch, *, network, optimizer, config: PPOConfig):
+def minibatch_update(
+    carry, minibatch: Batch, *, network, optimizer, config: PPOConfig, per_device: bool = False
+):
     """One Adam step on the PPO loss of a minibatch.
 
     Args:
         carry: (params, opt_state).
-        minibatch: `Batch` with leading axis config.minibatch_size.
+        minibatch: `Batch` with leading axis config.minibatch_size, or with
+            `per_device` this device's equal share of it.
+        per_device: inside `learn`'s per-device program: the gradients and
+            diagnostics (means over the share) are averaged over LINE_AXIS, so
+            every device takes the same step, that of the whole minibatch.
 
     Returns:
         ((params, opt_state), aux dict of float32 [] diagnostics incl. grad_norm).
@@ -186,12 +200,16 @@ def minibatch_update(carry, minibatch: Batch, *, network, optimizer, config: PPO
     (_, aux), grads = grad_fn(
         params, network, minibatch, config.clip_eps, config.vf_coef, config.ent_coef
     )
+    if per_device:
+        grads, aux = jax.lax.pmean((grads, aux), LINE_AXIS)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     params = optax.apply_updates(params, updates)
     return (params, opt_state), {**aux, "grad_norm": optax.tree.norm(grads)}
 
 
-def shard_minibatches(key: jax.Array, batch: Batch, config: PPOConfig, shards: int) -> Batch:
+def shard_minibatches(
+    key: jax.Array, batch: Batch, config: PPOConfig, shards: int, per_device: bool = False
+) -> Batch:
     """Shuffled minibatches of a line-major batch whose lines are split in `shards` blocks.
 
     Each block (the lines of one device) is shuffled on its own, and every
@@ -199,12 +217,20 @@ def shard_minibatches(key: jax.Array, batch: Batch, config: PPOConfig, shards: i
     sample crosses devices (the data-parallel split of Brax's PPO). With one block
     it is a plain shuffle of the batch.
 
+    Args:
+        per_device: `batch` is one device's block (inside `learn`'s per-device
+            program): its own shuffle, and its share of every minibatch.
+
     Returns:
-        `Batch` with leading axes [num_minibatches, minibatch_size].
+        `Batch` with leading axes [num_minibatches, minibatch_size] (with
+        `per_device`, [num_minibatches, minibatch_size / shards]).
     """
     per = config.batch_size // shards
     perms = jax.vmap(lambda k: jax.random.permutation(k, per))(jax.random.split(key, shards))
     m = config.num_minibatches
+    if per_device:
+        perm = block_rows(perms, 1)[0]
+        return jax.tree_util.tree_map(lambda x: x[perm].reshape((m, per // m) + x.shape[1:]), batch)
 
     def split(x):
         x = jax.vmap(lambda block, p: block[p])(x.reshape((shards, per) + x.shape[1:]), perms)
@@ -214,21 +240,39 @@ def shard_minibatches(key: jax.Array, batch: Batch, config: PPOConfig, shards: i
     return jax.tree_util.tree_map(split, batch)
 
 
-def epoch(carry, _, *, batch: Batch, network, optimizer, config: PPOConfig, shards: int = 1):
+def epoch(
+    carry,
+    _,
+    *,
+    batch: Batch,
+    network,
+    optimizer,
+    config: PPOConfig,
+    shards: int = 1,
+    per_device: bool = False,
+):
     """One pass over the batch in shuffled minibatches (`lax.scan`).
 
     Args:
         carry: (params, opt_state, key).
-        batch: `Batch` with leading axis config.batch_size, line-major.
+        batch: `Batch` with leading axis config.batch_size, line-major (with
+            `per_device`, this device's block of it).
         shards: blocks of lines the batch is split in (see `shard_minibatches`).
+        per_device: inside `learn`'s per-device program.
 
     Returns:
         ((params, opt_state, key), aux dict averaged over minibatches).
     """
     params, opt_state, key = carry
     key, k_perm = jax.random.split(key)
-    minibatches = shard_minibatches(k_perm, batch, config, shards)
-    step = functools.partial(minibatch_update, network=network, optimizer=optimizer, config=config)
+    minibatches = shard_minibatches(k_perm, batch, config, shards, per_device)
+    step = functools.partial(
+        minibatch_update,
+        network=network,
+        optimizer=optimizer,
+        config=config,
+        per_device=per_device,
+    )
     (params, opt_state), aux = jax.lax.scan(step, (params, opt_state), minibatches)
     return (params, opt_state, key), jax.tree_util.tree_map(jnp.mean, aux)
 
@@ -318,6 +362,45 @@ def summarize(transitions, ends, batch: Batch, aux, params, lr) -> dict[str, jnp
     return metrics
 
 
+def learn(params, opt_state, key, batch: Batch, network, optimizer, config: PPOConfig, shards: int):
+    """`config.update_epochs` epochs of minibatch SGD on a line-major batch.
+
+    With the lines split over several devices (`shards`), each device runs the
+    epochs on its own block of the batch as its own program (`jax.shard_map`, as
+    `rollout`), averaging every minibatch's gradients over the devices: the
+    data-parallel step of Brax's PPO, with no gather of the batch.
+
+    Returns:
+        (params, opt_state, aux dict of [update_epochs] diagnostics).
+    """
+
+    def run(params, opt_state, key, batch):
+        run_epoch = functools.partial(
+            epoch,
+            batch=batch,
+            network=network,
+            optimizer=optimizer,
+            config=config,
+            shards=shards,
+            per_device=shards > 1,
+        )
+        (params, opt_state, _), aux = jax.lax.scan(
+            run_epoch, (params, opt_state, key), None, length=config.update_epochs
+        )
+        return params, opt_state, aux
+
+    if shards == 1:
+        return run(params, opt_state, key, batch)
+    per_device = jax.shard_map(
+        run,
+        mesh=line_mesh(shards),
+        in_specs=(P(), P(), P(), P(LINE_AXIS)),
+        out_specs=(P(), P(), P()),
+        check_vma=False,
+    )
+    return per_device(params, opt_state, key, batch)
+
+
 @functools.partial(jax.jit, static_argnames=("env", "config", "shards"))
 def update_step(state: TrainState, env_params, *, env, config: PPOConfig, shards: int = 1):
     """One PPO update: rollout, GAE, epochs of minibatch SGD, normaliser update.
@@ -346,14 +429,12 @@ def update_step(state: TrainState, env_params, *, env, config: PPOConfig, shards
         env=env,
         env_params=env_params,
         config=config,
+        shards=shards,
     )
     rewards, ret_norm, ret_acc = scale_rewards(transitions, state.ret_norm, state.ret_acc, config)
     batch = make_batch(transitions, rewards, config)
-    run_epoch = functools.partial(
-        epoch, batch=batch, network=network, optimizer=optimizer, config=config, shards=shards
-    )
-    (params, opt_state, _), aux = jax.lax.scan(
-        run_epoch, (state.params, state.opt_state, k_sgd), None, length=config.update_epochs
+    params, opt_state, aux = learn(
+        state.params, state.opt_state, k_sgd, batch, network, optimizer, config, shards
     )
     norm = update_norm(state.norm, transitions.raw_obs) if config.normalize_obs else state.norm
     sgd_count = state.update * (config.update_epochs * config.num_minibatches)
@@ -471,7 +552,7 @@ def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
     """
     if line_shards(config) == 1:
         return state
-    mesh = Mesh(np.array(jax.devices()), ("lines",))
+    mesh = line_mesh()
     lines, replicated = NamedSharding(mesh, P("lines")), NamedSharding(mesh, P())
     shardings = jax.tree_util.tree_map(lambda _: replicated, state)
     shardings = shardings.replace(

@@ -8,18 +8,53 @@ params)`, whose features follow the observation in every vector the trainer
 stores (the actor reads only the observation part). Resets are expensive, so
 finished lines are reset inside a `lax.cond` that only runs when some line is done,
 each time with a fresh key.
+
+With the lines split over several devices (`shards`), the rollout runs as one
+program per device (`jax.shard_map` over the mesh axis `LINE_AXIS`): each device
+steps its own block of lines, with no collective inside the loop. The random
+draws are made for all lines and each device takes its block's rows, so the
+values are those of one program over every line.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from packline import scenarios
 from packline.batching import select_lines
 from train import networks
 from train.normalize import RunningNorm, normalize
+
+LINE_AXIS = "lines"  # the mesh axis the lines are split over
+
+
+def line_mesh(shards: int | None = None) -> Mesh:
+    """1-D mesh of every device (every process's in a multi-process run), axis LINE_AXIS.
+
+    Raises:
+        ValueError: `shards` given and not the device count.
+    """
+    devices = jax.devices()
+    if shards is not None and shards != len(devices):
+        raise ValueError(f"lines split over {shards} devices, but there are {len(devices)}")
+    return Mesh(np.array(devices), (LINE_AXIS,))
+
+
+def block_rows(x: jnp.ndarray, local: int) -> jnp.ndarray:
+    """This device's `local` rows of a [N, ...] array of every line's values.
+
+    Inside `rollout`'s per-device program (N = local x devices) the block is the
+    device's position on LINE_AXIS; with one program over every line it is `x`.
+    """
+    if x.shape[0] == local:
+        return x
+    start = jax.lax.axis_index(LINE_AXIS) * local
+    return jax.lax.dynamic_slice_in_dim(x, start, local)
 
 
 @struct.dataclass
@@ -117,24 +152,38 @@ def observe_lines(env_state, *, env, env_params, config) -> jnp.ndarray:
     return jnp.concatenate([obs, extra], axis=-1).astype(jnp.float32)
 
 
-def reset_lines(key: jax.Array, num_envs: int, *, env, env_params, config):
+def reset_lines(key: jax.Array, num_envs: int, *, env, env_params, config, local=None):
     """Resets `num_envs` lines with independent keys.
 
+    Args:
+        local: lines of this device's block (see `block_rows`; default all of them):
+            the keys are split for `num_envs` lines and the block's are used.
+
     Returns:
-        (env_state with leading axis N, raw trainer input float32 [N, D]).
+        (env_state with leading axis N (or `local`), raw trainer input float32 [N, D]).
     """
-    keys = jax.random.split(key, num_envs)
+    keys = block_rows(jax.random.split(key, num_envs), local or num_envs)
     state = jax.vmap(env.reset, in_axes=(0, None))(keys, env_params)
     return state, observe_lines(state, env=env, env_params=env_params, config=config)
 
 
 def reset_done_lines(
-    key: jax.Array, env_state, obs: jnp.ndarray, done: jnp.ndarray, *, env, env_params, config
+    key: jax.Array,
+    env_state,
+    obs: jnp.ndarray,
+    done: jnp.ndarray,
+    *,
+    env,
+    env_params,
+    config,
+    shards: int = 1,
 ):
     """Auto-reset: replaces finished lines by fresh episodes (fresh key each time).
 
-    The (expensive) reset runs only when some line is done (`lax.cond`); the reset
-    states are selected only where `done` [N] is True.
+    The (expensive) reset runs only when some line is done (`lax.cond`; in a
+    device's program, some line of its block); the reset states are selected only
+    where `done` [N] is True. `shards`: devices the lines are split over (the keys
+    are split for done.shape[0] x shards lines).
 
     Returns:
         (env_state, raw obs float32 [N, D]) after the reset.
@@ -142,8 +191,9 @@ def reset_done_lines(
 
     def do_reset(operands):
         key, env_state, obs, done = operands
+        local = done.shape[0]
         fresh_state, fresh_obs = reset_lines(
-            key, done.shape[0], env=env, env_params=env_params, config=config
+            key, local * shards, env=env, env_params=env_params, config=config, local=local
         )
         return select_lines(done, fresh_state, env_state), select_lines(done, fresh_obs, obs)
 
@@ -238,7 +288,16 @@ def recording_window_over(env_state, info, env_params) -> jnp.ndarray:
 
 
 def env_step(
-    carry: RolloutState, key: jax.Array, *, params, norm, network, env, env_params, config
+    carry: RolloutState,
+    key: jax.Array,
+    *,
+    params,
+    norm,
+    network,
+    env,
+    env_params,
+    config,
+    shards: int = 1,
 ) -> tuple[RolloutState, tuple[Transition, EpisodeEnd]]:
     """One control step of N lines: act, step, auto-reset.
 
@@ -252,6 +311,8 @@ def env_step(
         key: PRNG key of this step.
         params, norm, network: policy parameters, observation statistics, module.
         env, env_params, config: environment module, its params, `PPOConfig`.
+        shards: devices the lines are split over; the step then runs on one
+            device's block of N / shards lines (see `rollout`).
 
     Returns:
         (rollout state after the step, (transition [N] with value 0, finished-episode
@@ -260,7 +321,9 @@ def env_step(
     k_act, k_reset = jax.random.split(key)
     obs = maybe_normalize(norm, carry.obs, config)
     mean, log_std = network.apply(params, obs, method=network.policy)
-    action, log_prob = networks.sample_action(k_act, mean, log_std)
+    local = mean.shape[0]
+    noise = jax.random.normal(k_act, (local * shards,) + mean.shape[1:], mean.dtype)
+    action, log_prob = networks.action_from_noise(block_rows(noise, local), mean, log_std)
     env_action = jnp.clip(action[..., 0] + prior_action(carry.obs, env, env_params, config), -1, 1)
     env_state, next_obs, reward, terminated, truncated, info = jax.vmap(
         env.step, in_axes=(0, 0, None)
@@ -276,7 +339,14 @@ def env_step(
     )
     acc, end = accumulate_episode(carry.acc, reward, info, done)
     env_state, next_obs = reset_done_lines(
-        k_reset, env_state, next_obs, done, env=env, env_params=env_params, config=config
+        k_reset,
+        env_state,
+        next_obs,
+        done,
+        env=env,
+        env_params=env_params,
+        config=config,
+        shards=shards,
     )
     transition = Transition(
         obs=obs,
@@ -324,28 +394,49 @@ def rollout(
     env,
     env_params,
     config,
+    shards: int = 1,
 ) -> tuple[RolloutState, Transition, EpisodeEnd]:
     """Runs `config.rollout_len` steps of `config.num_envs` lines (`lax.scan`).
+
+    Args:
+        shards: devices the lines are split over (`line_mesh`, the first axis of
+            `state`'s leaves sharded on LINE_AXIS): each device runs the scan on
+            its block of lines as its own program (`jax.shard_map`), with the same
+            values as one program over every line. 1: one program.
 
     Returns:
         (final rollout state, transitions [T, N, ...], finished-episode stats [T, N]).
     """
 
-    def body(carry, step_key):
-        return env_step(
-            carry,
-            step_key,
-            params=params,
-            norm=norm,
-            network=network,
-            env=env,
-            env_params=env_params,
-            config=config,
-        )
+    def run(params, norm, state, key, env_params):
+        def body(carry, step_key):
+            return env_step(
+                carry,
+                step_key,
+                params=params,
+                norm=norm,
+                network=network,
+                env=env,
+                env_params=env_params,
+                config=config,
+                shards=shards,
+            )
 
-    keys = jax.random.split(key, config.rollout_len)
-    state, (transitions, ends) = jax.lax.scan(body, state, keys)
-    transitions = with_values(
-        transitions, state.obs, params=params, norm=norm, network=network, config=config
+        keys = jax.random.split(key, config.rollout_len)
+        state, (transitions, ends) = jax.lax.scan(body, state, keys)
+        transitions = with_values(
+            transitions, state.obs, params=params, norm=norm, network=network, config=config
+        )
+        return state, transitions, ends
+
+    if shards == 1:
+        return run(params, norm, state, key, env_params)
+    lines, steps = P(LINE_AXIS), P(None, LINE_AXIS)
+    per_device = jax.shard_map(
+        run,
+        mesh=line_mesh(shards),
+        in_specs=(P(), P(), lines, P(), P()),
+        out_specs=(lines, steps, steps),
+        check_vma=False,  # the per-device conds differ on purpose (each block's own resets)
     )
-    return state, transitions, ends
+    return per_device(params, norm, state, key, env_params)
