@@ -46,9 +46,11 @@ def update_norm(norm: RunningNorm, batch: jnp.ndarray) -> RunningNorm:
     Returns:
         Updated statistics; equal to the moments of all samples seen so far.
     """
+    # Reduced over the sample axes in place: flattening them first would gather a
+    # batch that is sharded on one of them onto every device.
     x = batch.astype(jnp.float32)
-    axes = tuple(range(x.ndim - 1))  # reduced in place: no reshape that would gather a
-    n_b = jnp.float32(x.size // x.shape[-1])  # batch sharded on one of its sample axes
+    axes = tuple(range(x.ndim - 1))
+    n_b = jnp.float32(x.size // x.shape[-1])
     mean_b = jnp.mean(x, axis=axes)
     m2_b = jnp.sum(jnp.square(x - mean_b), axis=axes)
     n = norm.count + n_b

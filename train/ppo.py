@@ -56,6 +56,7 @@ from train.rollout import (
     block_rows,
     init_rollout_state,
     line_mesh,
+    per_device_program,
     rollout,
 )
 
@@ -389,16 +390,8 @@ def learn(params, opt_state, key, batch: Batch, network, optimizer, config: PPOC
         )
         return params, opt_state, aux
 
-    if shards == 1:
-        return run(params, opt_state, key, batch)
-    per_device = jax.shard_map(
-        run,
-        mesh=line_mesh(shards),
-        in_specs=(P(), P(), P(), P(LINE_AXIS)),
-        out_specs=(P(), P(), P()),
-        check_vma=False,
-    )
-    return per_device(params, opt_state, key, batch)
+    run = per_device_program(run, shards, (P(), P(), P(), P(LINE_AXIS)), (P(), P(), P()))
+    return run(params, opt_state, key, batch)
 
 
 @functools.partial(jax.jit, static_argnames=("env", "config", "shards"))
@@ -553,7 +546,7 @@ def shard_state(state: TrainState, config: PPOConfig) -> TrainState:
     if line_shards(config) == 1:
         return state
     mesh = line_mesh()
-    lines, replicated = NamedSharding(mesh, P("lines")), NamedSharding(mesh, P())
+    lines, replicated = NamedSharding(mesh, P(LINE_AXIS)), NamedSharding(mesh, P())
     shardings = jax.tree_util.tree_map(lambda _: replicated, state)
     shardings = shardings.replace(
         rollout=jax.tree_util.tree_map(lambda _: lines, state.rollout), ret_acc=lines

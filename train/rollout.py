@@ -45,6 +45,21 @@ def line_mesh(shards: int | None = None) -> Mesh:
     return Mesh(np.array(devices), (LINE_AXIS,))
 
 
+def per_device_program(fn, shards: int, in_specs, out_specs):
+    """`fn` as one program per device over `line_mesh(shards)` (`jax.shard_map`).
+
+    Each device runs `fn` on its block of the arguments split on LINE_AXIS by
+    `in_specs` (replicated elsewhere); with one shard, `fn` itself. The programs'
+    `lax.cond`s may take different branches on purpose (each block's own resets),
+    so the varying-axis check is off.
+    """
+    if shards == 1:
+        return fn
+    return jax.shard_map(
+        fn, mesh=line_mesh(shards), in_specs=in_specs, out_specs=out_specs, check_vma=False
+    )
+
+
 def block_rows(x: jnp.ndarray, local: int) -> jnp.ndarray:
     """This device's `local` rows of a [N, ...] array of every line's values.
 
@@ -429,14 +444,6 @@ def rollout(
         )
         return state, transitions, ends
 
-    if shards == 1:
-        return run(params, norm, state, key, env_params)
     lines, steps = P(LINE_AXIS), P(None, LINE_AXIS)
-    per_device = jax.shard_map(
-        run,
-        mesh=line_mesh(shards),
-        in_specs=(P(), P(), lines, P(), P()),
-        out_specs=(lines, steps, steps),
-        check_vma=False,  # the per-device conds differ on purpose (each block's own resets)
-    )
-    return per_device(params, norm, state, key, env_params)
+    run = per_device_program(run, shards, (P(), P(), lines, P(), P()), (lines, steps, steps))
+    return run(params, norm, state, key, env_params)
