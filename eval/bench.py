@@ -4,6 +4,7 @@ Usage:
     python -m eval.bench [--json OUT] [--quick] [--no-peers]    # the table of every figure
     python -m eval.bench --lines 1024 [--steps 30] [--repeats 3] [--devices N]   # one figure
     python -m eval.bench --trainer [--repeats 5]
+    python -m eval.bench --paired 9    # our updates and brax's, timed in turns
 
 The table: simulated seconds per wall second of 1, 64, 1024 and 4096 vmapped lines
 (every step one control second, 20 ticks at the default dt, observation computed;
@@ -29,6 +30,7 @@ if __name__ == "__main__" and "jax" not in sys.modules:
     )
 
 import argparse
+import dataclasses
 import functools
 import json
 import statistics
@@ -48,7 +50,7 @@ from eval.bench_distributed import two_process_env_steps_per_s
 from eval.profile_log import write_run_logs
 from packline import env, episode
 from packline import traces as tr
-from train import ppo
+from train import ppo, rollout
 from train.config import PPOConfig
 
 
@@ -115,22 +117,55 @@ def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
     )
 
 
+def _trainer_parts(config: PPOConfig):
+    """The default trainer's state, a timed ``update(state) -> state`` and a timed
+    ``env_roll(env_state) -> env_state`` of the same lines (see :func:`trainer_benchmark`)."""
+    params = env.make_params(**config.env_kwargs)
+    shards = ppo.line_shards(config)
+    state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
+    update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
+    actions = jax.random.uniform(
+        jax.random.PRNGKey(1), (config.rollout_len, config.num_envs), minval=-0.2, maxval=0.1
+    )
+
+    def steps(env_state, acts):
+        def body(s, a):
+            s = jax.vmap(env.step, in_axes=(0, 0, None))(s, a, params)[0]
+            x = rollout.observe_lines(s, env=env, env_params=params, config=config)
+            return s, jnp.sum(x)
+
+        s, checks = jax.lax.scan(body, env_state, acts)
+        return s, checks[None]  # [1, rollout_len] per device: nothing optimised away
+
+    spec = P(rollout.LINE_AXIS)
+    roll = jax.jit(
+        rollout.per_device_program(steps, shards, (spec, P(None, rollout.LINE_AXIS)), spec)
+    )
+    return (
+        state,
+        lambda s: jax.block_until_ready(update(s, params)[0]),
+        lambda es: jax.block_until_ready(roll(es, actions)[0]),
+    )
+
+
 def trainer_benchmark(repeats: int, config=None) -> dict:
     """Median wall time of one PPO update (`train.ppo.update_step`), compilation excluded.
+
+    ``env_s`` times the env alone on the same lines: ``rollout_len`` control steps of
+    fixed actions, the trainer's inputs (observation and privileged critic features)
+    computed, one program per device as the update's rollout runs it; no policy,
+    no resets.
 
     Args:
         repeats: timed updates after the compiling one.
         config: `PPOConfig` (default: the trainer's defaults).
     """
     config = config or PPOConfig()
-    params = env.make_params(**config.env_kwargs)
-    shards = ppo.line_shards(config)
-    state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
-    update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
-    wall, compile_s = _median_wall(lambda s: update(s, params)[0], state, repeats)
-    env_s = benchmark(config.num_envs, config.rollout_len, repeats)["wall_s"]
+    state, update, env_roll = _trainer_parts(config)
+    wall, compile_s = _median_wall(update, state, repeats)
+    env_s = _median_wall(env_roll, state.rollout.env_state, repeats)[0]
     return dict(
-        devices=shards,
+        devices=ppo.line_shards(config),
         update_s=wall,
         env_s=env_s,
         beyond_env_s=wall - env_s,
@@ -139,6 +174,74 @@ def trainer_benchmark(repeats: int, config=None) -> dict:
         training_s=config.num_updates * wall,
         total_env_steps=config.num_updates * config.batch_size,
     )
+
+
+def paired_trainer_benchmark(updates: int, config=None, progress: bool = False) -> dict:
+    """Our PPO update and brax's, interleaved in one process (issue 26, item 1).
+
+    brax's ``ppo.train`` runs ``updates`` training steps of the same config on the same
+    line, as as many epochs (one update each) where ``updates`` is at most 10 or has a
+    divisor from 2 to 10 (else brax rounds its epochs up to several updates, and each
+    epoch's time is divided by its updates). After each of its epochs, outside its
+    timing, one of our updates and one env-alone roll (:func:`trainer_benchmark`'s
+    ``env_s``) are timed. So the three are measured in turns, minute by minute, and a
+    machine whose speed drifts slows all three alike. brax's first (compiling) epoch
+    and the turn after it are left out; ours compiles before brax starts.
+
+    Args:
+        updates: brax's training steps (at least 3).
+        config: `PPOConfig` (default: the trainer's defaults).
+        progress: brax's tqdm bar.
+
+    Returns:
+        dict: ``ours_update_s``, ``brax_update_s``, ``env_s`` (lists, one per turn), their
+        medians ``ours_s``, ``brax_s``, ``env_median_s``, and the env steps per second
+        of each (``ours_env_steps_per_s``, ``brax_env_steps_per_s``).
+    """
+    from eval.peers import brax_ppo as brax_peer
+
+    if updates < 3:
+        raise ValueError(f"paired trainer timing needs at least 3 updates, got {updates}")
+    config = config or PPOConfig()
+    state, update, env_roll = _trainer_parts(config)
+    carry = {"train": update(state), "env": env_roll(state.rollout.env_state)}  # compiles
+    turns: dict = {"ours_update_s": [], "env_s": []}
+
+    def after_epoch(_row):
+        for name, key, fn in (("ours_update_s", "train", update), ("env_s", "env", env_roll)):
+            t0 = time.perf_counter()
+            carry[key] = fn(carry[key])
+            turns[name].append(time.perf_counter() - t0)
+
+    res = brax_peer.train_brax(
+        updates * config.batch_size, config.seed, progress, after_epoch, **_overrides(config)
+    )
+    rows = res["epochs"]  # cumulative steps and training time at each epoch's end
+    out = dict(
+        brax_update_s=[  # an epoch's time per update (brax may round an epoch up to more)
+            (b["walltime_s"] - a["walltime_s"])
+            * config.batch_size
+            / (b["env_steps"] - a["env_steps"])
+            for a, b in zip(rows[:-1], rows[1:])
+        ],
+        ours_update_s=turns["ours_update_s"][1:],
+        env_s=turns["env_s"][1:],
+    )
+    out.update(
+        ours_s=statistics.median(out["ours_update_s"]),
+        brax_s=statistics.median(out["brax_update_s"]),
+        env_median_s=statistics.median(out["env_s"]),
+    )
+    out["ours_env_steps_per_s"] = config.batch_size / out["ours_s"]
+    out["brax_env_steps_per_s"] = config.batch_size / out["brax_s"]
+    return out
+
+
+def _overrides(config: PPOConfig) -> dict:
+    """``config``'s fields that differ from the defaults (brax's peer rebuilds its config)."""
+    default, skip = PPOConfig(), ("seed", "total_env_steps")
+    names = [f.name for f in dataclasses.fields(config) if f.name not in skip]
+    return {n: getattr(config, n) for n in names if getattr(config, n) != getattr(default, n)}
 
 
 def computation_time(controller: str, trace_path: str, repeats: int, log_dir=None) -> dict:
@@ -157,6 +260,8 @@ def computation_time(controller: str, trace_path: str, repeats: int, log_dir=Non
 
 
 LINE_COUNTS = ("1", "64", "1024", "4096")
+# brax's training steps in the paired timing (one epoch each; the first compiles).
+PAIRED_UPDATES = 10
 # The batched tick's hand-counted limit on 2 cores (results/tick_limit.md).
 TICK_LIMIT_SIM_S_PER_S = 117_000.0
 # (name, what it is, the run's figure key, ">=" or "<=", target); issue 26 and 25's targets.
@@ -255,12 +360,12 @@ def _peers(it, tmp: str, trace: str, quick: bool, repeats: int) -> dict:
     out["simpy_ms_per_sim_s"] = _peer("simpy", lambda: simpy_line.ms_per_sim_s(det, prof, repeats))
     next(it)
 
-    def brax_sps():
-        from eval.peers import brax_ppo as brax_peer
+    def brax_paired():
+        return paired_trainer_benchmark(3 if quick else PAIRED_UPDATES)
 
-        return brax_peer.env_steps_per_s()
-
-    out["brax_train_env_steps_per_s"] = _peer("brax", brax_sps)
+    paired = _peer("brax", brax_paired)
+    out["trainer_paired"] = paired
+    out["brax_train_env_steps_per_s"] = paired and paired["brax_env_steps_per_s"]
     next(it)
 
     def sb3_sps():
@@ -282,8 +387,16 @@ def ratios(r: dict) -> dict:
     ms, simpy = r["ms_per_sim_s"], r.get("simpy_ms_per_sim_s")
     ours_sps = r.get("train_env_steps_per_s")
     brax_sps = r.get("brax_train_env_steps_per_s")
-    brax_update = _div(ours_sps and r["train_update_s"] * ours_sps, brax_sps)  # same batch
-    brax_beyond = None if brax_update is None else brax_update - r["train_env_s"]
+    paired = r.get("trainer_paired")
+    if paired:  # ours and brax's timed in turns: the figures that judge item 1
+        ours_update, brax_update = paired["ours_s"], paired["brax_s"]
+        ours_beyond = ours_update - paired["env_median_s"]
+        brax_beyond = brax_update - paired["env_median_s"]
+        ours_sps = paired["ours_env_steps_per_s"]
+    else:  # a run of each, at different minutes (an older bench JSON)
+        brax_update = _div(ours_sps and r["train_update_s"] * ours_sps, brax_sps)  # same batch
+        brax_beyond = None if brax_update is None else brax_update - r["train_env_s"]
+        ours_beyond = r.get("train_beyond_env_s")
     return {
         "ms_per_sim_s_ours_over_simpy": _div(ms.get("baseline"), simpy),
         "ms_per_sim_s_ours_over_simpy_rl": _div(ms.get("rl"), simpy),
@@ -295,7 +408,7 @@ def ratios(r: dict) -> dict:
         ),
         "brax_update_s": brax_update,
         "brax_beyond_env_s": brax_beyond,
-        "beyond_env_ours_over_brax": _div(r.get("train_beyond_env_s"), brax_beyond),
+        "beyond_env_ours_over_brax": _div(ours_beyond, brax_beyond),
     }
 
 
@@ -360,6 +473,13 @@ def format_table(r: dict) -> str:
         f"{_fmt(r.get('train_update_s'), '.3f')} / {_fmt(r.get('train_env_s'), '.3f')} / "
         f"{_fmt(r.get('train_beyond_env_s'), '.3f')}"
     )
+    paired = r.get("trainer_paired")
+    if paired:
+        label = "update s in turns with brax: ours / brax's / env"
+        lines.append(
+            f"{label:<52} {paired['ours_s']:.3f} / {paired['brax_s']:.3f} / "
+            f"{paired['env_median_s']:.3f} (medians of {len(paired['ours_update_s'])})"
+        )
     two = r.get("two_processes")
     if two:
         label = "env steps per s, our PPO: 2 processes / 1 process"
@@ -404,6 +524,12 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--devices", type=int, default=None, help="XLA host devices (default: cores)")
     p.add_argument("--trainer", action="store_true", help="time PPO updates of the defaults")
+    p.add_argument(
+        "--paired",
+        type=int,
+        metavar="UPDATES",
+        help="time our updates and brax's in turns, UPDATES of brax's (>= 3)",
+    )
     p.add_argument("--json", metavar="OUT", help="write every figure of the table as JSON")
     p.add_argument("--quick", action="store_true", help="a fast smoke run (not the figures)")
     p.add_argument("--no-peers", action="store_true", help="leave SimPy, brax and SB3 out")
@@ -419,6 +545,21 @@ def main(argv=None) -> int:
             f"{r['total_env_steps'] / 1e6:.1f} M steps would train in "
             f"{r['training_s'] / 60:.1f} min (compilation excluded: {r['compile_s']:.1f} s)"
         )
+        return 0
+    if args.paired is not None:
+        if args.paired < 3:
+            p.error(f"--paired must be >= 3, got {args.paired}")
+        r = paired_trainer_benchmark(args.paired, progress=not args.no_progress)
+        n = len(r["ours_update_s"])
+        print(
+            f"PPO update of the defaults, in turns (median of {n}): ours {r['ours_s']:.3f} s, "
+            f"brax's {r['brax_s']:.3f} s, the env alone {r['env_median_s']:.3f} s; "
+            f"ours / brax's env steps per s {r['brax_s'] / r['ours_s']:.3f}; beyond the env "
+            f"{r['ours_s'] - r['env_median_s']:.3f} s against "
+            f"{r['brax_s'] - r['env_median_s']:.3f} s"
+        )
+        for a, b, e in zip(r["ours_update_s"], r["brax_update_s"], r["env_s"]):
+            print(f"  turn: ours {a:.3f}  brax {b:.3f}  env {e:.3f}")
         return 0
     if args.lines is not None:
         r = benchmark(args.lines, args.steps, args.repeats, args.dt)

@@ -210,9 +210,10 @@ def compile_clock():
 class _Progress:
     """brax's ``progress_fn``: epoch reports (with timing), training episodes, a tqdm bar."""
 
-    def __init__(self, total: int, show: bool, clock: dict):
+    def __init__(self, total: int, show: bool, clock: dict, after_epoch=None):
         from tqdm.auto import tqdm
 
+        self._after_epoch = after_epoch
         self.epochs: list[dict] = []
         self.episode: dict = {}
         self._clock = clock
@@ -229,6 +230,8 @@ class _Progress:
             self.epochs.append(row)
             self._bar.update(int(step) - self._bar.n)
             self._bar.set_postfix(sps=f"{row['sps']:,.0f}")
+            if self._after_epoch is not None:
+                self._after_epoch(row)
         elif any(k.startswith("episode/") for k in metrics):
             self.episode = {k: float(v) for k, v in metrics.items()}
 
@@ -380,10 +383,13 @@ def replicate_on_pmap_axis():
             delattr(jax, name)
 
 
-def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True) -> dict:
+def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True, after_epoch=None):
     """``ppo.train`` on ``line`` (wrapped by ``wrap_for_training``) with ``config``'s knobs.
 
     ``config``'s environment options are not read here: ``line`` carries its params.
+    ``after_epoch(row)``, if given, is called after each of brax's epochs with its
+    report (``env_steps``, cumulative ``walltime_s``, ``sps``), outside brax's timing:
+    ``eval.bench`` times its own updates there, interleaved with brax's.
 
     Returns:
         See :func:`train_brax`.
@@ -391,7 +397,7 @@ def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True) -> dic
     kwargs = brax_kwargs(config, line.episode_length)
     t0 = time.perf_counter()
     with compile_clock() as clock, replicate_on_pmap_axis():
-        prog = _Progress(kwargs["num_timesteps"], progress, clock)
+        prog = _Progress(kwargs["num_timesteps"], progress, clock, after_epoch)
         try:
             make_policy, params, _ = ppo.train(
                 wrap_for_training(line),
@@ -416,7 +422,13 @@ def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True) -> dic
     )
 
 
-def train_brax(total_steps: int | None = None, seed: int = 0, progress: bool = True, **overrides):
+def train_brax(
+    total_steps: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    after_epoch=None,
+    **overrides,
+):
     """Trains brax's PPO on the line with ``PPOConfig``'s defaults (and ``overrides``).
 
     Args:
@@ -424,6 +436,7 @@ def train_brax(total_steps: int | None = None, seed: int = 0, progress: bool = T
             brax runs whole updates of num_envs * rollout_len steps).
         seed: PRNG seed of brax's training.
         progress: tqdm bar on stderr.
+        after_epoch: called after each epoch (see :func:`run_brax`).
         **overrides: ``PPOConfig`` fields (e.g. ``num_envs=8, episode_s=60``).
 
     Returns:
@@ -435,7 +448,7 @@ def train_brax(total_steps: int | None = None, seed: int = 0, progress: bool = T
     """
     config = make_config(total_steps, seed, **overrides)
     line = PacklineEnv(env.make_params(**config.env_kwargs), privileged=config.privileged_critic)
-    return run_brax(line, config, progress)
+    return run_brax(line, config, progress, after_epoch)
 
 
 def env_steps_per_s(total_steps: int = BENCH_UPDATES * PPOConfig().batch_size, seed: int = 0):

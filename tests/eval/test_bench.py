@@ -78,6 +78,39 @@ def test_table_has_every_peer_ratio_and_target():
     assert "40.0 / 90.0" in text and "6.00 / 12.00" in text
 
 
+def test_paired_timings_judge_the_trainer_ratio():
+    """With ours and brax's updates timed in turns, the ratio and the work beyond the
+    env come from those turns, not from the lone trainer stage's timing."""
+    r = {
+        "ms_per_sim_s": {"baseline": 0.5, "rl": 0.5},
+        "train_env_steps_per_s": 1_000.0,  # the lone stage, at another minute: ignored
+        "train_update_s": 10.0,
+        "train_env_s": 9.0,
+        "train_beyond_env_s": 1.0,
+        "brax_train_env_steps_per_s": 8_000.0,
+        "trainer_paired": {
+            "ours_s": 1.0,
+            "brax_s": 1.25,
+            "env_median_s": 0.6,
+            "ours_env_steps_per_s": 10_000.0,
+            "brax_env_steps_per_s": 8_000.0,
+        },
+    }
+    rt = bench.ratios(r)
+    assert rt["train_env_steps_per_s_ours_over_brax"] == pytest.approx(1.25)
+    assert rt["brax_update_s"] == pytest.approx(1.25)
+    assert rt["brax_beyond_env_s"] == pytest.approx(0.65)
+    assert rt["beyond_env_ours_over_brax"] == pytest.approx(0.4 / 0.65)
+
+
+def test_paired_timing_refuses_too_few_updates(capsys):
+    with pytest.raises(ValueError, match="at least 3 updates"):
+        bench.paired_trainer_benchmark(2)
+    with pytest.raises(SystemExit) as err:
+        bench.main(["--paired", "2"])
+    assert err.value.code == 2 and "--paired must be >= 3" in capsys.readouterr().err
+
+
 def test_one_line_runs_on_one_device():
     r = bench.benchmark(1, 2, 1)
     assert r["devices"] == 1 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] >= 0

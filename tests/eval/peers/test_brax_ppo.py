@@ -28,7 +28,9 @@ def test_brax_ppo_train_runs_on_the_adapter(tmp_path):
         EnvConfig(warmup_s=5.0, history=5, plan_attempts=1), episode_s=EPISODE_S
     )
     line = PacklineEnv(params, privileged=True)
-    res = bp.run_brax(line, CONFIG, progress=False)
+    seen = []  # after_epoch runs after each epoch, with its report (eval.bench's turns)
+    res = bp.run_brax(line, CONFIG, progress=False, after_epoch=seen.append)
+    assert seen == res["epochs"]
     assert res["env_steps"] == CONFIG.num_updates * CONFIG.batch_size
     assert [e["env_steps"] for e in res["epochs"]] == [128, 256, 384, 512]
     assert res["env_steps_per_s"] > 0 and res["compile_s"] > 0
