@@ -31,7 +31,6 @@ if __name__ == "__main__" and "jax" not in sys.modules:
 
 import argparse
 import dataclasses
-import functools
 import json
 import statistics
 import tempfile
@@ -118,12 +117,14 @@ def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
 
 
 def _trainer_parts(config: PPOConfig):
-    """The default trainer's state, a timed ``update(state) -> state`` and a timed
-    ``env_roll(env_state) -> env_state`` of the same lines (see :func:`trainer_benchmark`)."""
+    """The default trainer's state, a timed ``update(state) -> state`` (the one
+    ``python -m train.ppo`` runs, ``ppo.compiled_update``) and a timed ``env_roll(env_state)
+    -> env_state`` of the same lines (see :func:`trainer_benchmark`); both compile the
+    env's params in as constants."""
     params = env.make_params(**config.env_kwargs)
     shards = ppo.line_shards(config)
     state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
-    update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
+    update = ppo.compiled_update(params, env=env, config=config, shards=shards)
     actions = jax.random.uniform(
         jax.random.PRNGKey(1), (config.rollout_len, config.num_envs), minval=-0.2, maxval=0.1
     )
@@ -143,7 +144,7 @@ def _trainer_parts(config: PPOConfig):
     )
     return (
         state,
-        lambda s: jax.block_until_ready(update(s, params)[0]),
+        lambda s: jax.block_until_ready(update(s)[0]),
         lambda es: jax.block_until_ready(roll(es, actions)[0]),
     )
 

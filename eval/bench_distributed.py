@@ -44,7 +44,6 @@ def measure_update(updates: int, config: PPOConfig) -> dict:
         dict: devices, processes, update_s (median), compile_s (the first update
         less the median), env_steps_per_s (global batch / median).
     """
-    import functools
 
     import jax
 
@@ -56,14 +55,14 @@ def measure_update(updates: int, config: PPOConfig) -> dict:
     if shards != jax.device_count():
         raise ValueError(f"{config.num_envs} lines do not split over {jax.device_count()} devices")
     state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
-    update = functools.partial(ppo.update_step, env=env, config=config, shards=shards)
+    update = ppo.compiled_update(params, env=env, config=config, shards=shards)
     t0 = time.perf_counter()
-    state = jax.block_until_ready(update(state, params)[0])
+    state = jax.block_until_ready(update(state)[0])
     first = time.perf_counter() - t0
     times = []
     for _ in range(updates):
         t0 = time.perf_counter()
-        state = jax.block_until_ready(update(state, params)[0])
+        state = jax.block_until_ready(update(state)[0])
         times.append(time.perf_counter() - t0)
     wall = statistics.median(times)
     return dict(
