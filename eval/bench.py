@@ -149,7 +149,7 @@ def _trainer_parts(config: PPOConfig):
     )
 
 
-def trainer_benchmark(repeats: int, config=None) -> dict:
+def trainer_benchmark(repeats: int, config=None, parts=None) -> dict:
     """Median wall time of one PPO update (`train.ppo.update_step`), compilation excluded.
 
     ``env_s`` times the env alone on the same lines: ``rollout_len`` control steps of
@@ -160,9 +160,11 @@ def trainer_benchmark(repeats: int, config=None) -> dict:
     Args:
         repeats: timed updates after the compiling one.
         config: `PPOConfig` (default: the trainer's defaults).
+        parts: :func:`_trainer_parts` of ``config``, already built (the bench shares
+            one compiled update between this stage and the paired one).
     """
     config = config or PPOConfig()
-    state, update, env_roll = _trainer_parts(config)
+    state, update, env_roll = parts or _trainer_parts(config)
     wall, compile_s = _median_wall(update, state, repeats)
     env_s = _median_wall(env_roll, state.rollout.env_state, repeats)[0]
     return dict(
@@ -177,7 +179,7 @@ def trainer_benchmark(repeats: int, config=None) -> dict:
     )
 
 
-def paired_trainer_benchmark(updates: int, config=None, progress: bool = False) -> dict:
+def paired_trainer_benchmark(updates: int, config=None, progress: bool = False, parts=None) -> dict:
     """Our PPO update and brax's, interleaved in one process (issue 26, item 1).
 
     brax's ``ppo.train`` runs ``updates`` training steps of the same config on the same
@@ -193,6 +195,7 @@ def paired_trainer_benchmark(updates: int, config=None, progress: bool = False) 
         updates: brax's training steps (at least 3).
         config: `PPOConfig` (default: the trainer's defaults).
         progress: brax's tqdm bar.
+        parts: as for :func:`trainer_benchmark`.
 
     Returns:
         dict: ``ours_update_s``, ``brax_update_s``, ``env_s`` (lists, one per turn), their
@@ -204,8 +207,8 @@ def paired_trainer_benchmark(updates: int, config=None, progress: bool = False) 
     if updates < 3:
         raise ValueError(f"paired trainer timing needs at least 3 updates, got {updates}")
     config = config or PPOConfig()
-    state, update, env_roll = _trainer_parts(config)
-    carry = {"train": update(state), "env": env_roll(state.rollout.env_state)}  # compiles
+    state, update, env_roll = parts or _trainer_parts(config)
+    carry = {"train": update(state), "env": env_roll(state.rollout.env_state)}  # compiled
     turns: dict = {"ours_update_s": [], "env_s": []}
 
     def after_epoch(_row):
@@ -312,7 +315,8 @@ def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> di
             out["ms_per_sim_s"][c] = r["ms_per_sim_s"]
             out["compile_s"][f"computation time {c}"] = r["compile_s"]
         next(it)
-        r = trainer_benchmark(1 if quick else repeats)
+        parts = _trainer_parts(PPOConfig())  # one compiled update for both trainer stages
+        r = trainer_benchmark(1 if quick else repeats, parts=parts)
         out["train_env_steps_per_s"] = r["env_steps_per_s"]
         out["train_update_s"], out["train_env_s"] = r["update_s"], r["env_s"]
         out["train_beyond_env_s"] = r["beyond_env_s"]
@@ -323,7 +327,7 @@ def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> di
             next(it)
             out["two_processes"] = two_process_env_steps_per_s(repeats)
         if peers:
-            out.update(_peers(it, tmp, trace, quick, repeats))
+            out.update(_peers(it, tmp, trace, quick, repeats, parts))
     bar.close()
     best = max(v for k, v in out["sim_seconds_per_wall_second"].items() if int(k) >= 1024)
     out["fraction_of_tick_limit"] = best / TICK_LIMIT_SIM_S_PER_S
@@ -351,7 +355,7 @@ def deploy_figures(n_calls: int, round_trip_steps: int) -> dict:
     return {"action_us": _peer("export", actions), "round_trip_ms": _peer("deploy", trip)}
 
 
-def _peers(it, tmp: str, trace: str, quick: bool, repeats: int) -> dict:
+def _peers(it, tmp: str, trace: str, quick: bool, repeats: int, parts) -> dict:
     name = Path(trace).stem
     det, prof = f"{tmp}/{name}.detections.csv", f"{tmp}/{name}.profile.csv"
     out = {}
@@ -362,7 +366,7 @@ def _peers(it, tmp: str, trace: str, quick: bool, repeats: int) -> dict:
     next(it)
 
     def brax_paired():
-        return paired_trainer_benchmark(3 if quick else PAIRED_UPDATES)
+        return paired_trainer_benchmark(3 if quick else PAIRED_UPDATES, parts=parts)
 
     paired = _peer("brax", brax_paired)
     out["trainer_paired"] = paired

@@ -471,8 +471,9 @@ def compiled_update(env_params, *, env, config: PPOConfig, shards: int = 1):
 
     XLA folds the constants into the line's tick (the scenario's flags, speeds and
     positions), as brax's `ppo.train` compiles an env that holds its params: the
-    update of the defaults took 0.88 s against 0.96 s with every param an argument
-    (medians of 9, alternated on the 2-core machine). The float rounding of the
+    update of the defaults took 0.88 s against 0.96 s, and 1.03 s against 1.08 s in
+    a second run, with every param an argument (medians of 9, alternated on the
+    2-core machine). The float rounding of the
     folded arithmetic may differ at the last bit, so the same seed trains another
     file than `update_step(state, env_params)` would; every call of the returned
     function gives the same bits.
