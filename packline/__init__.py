@@ -2,13 +2,19 @@
 
 ``EnvConfig``, ``EnvParams`` and ``make_params`` are loaded on first use (PEP 562),
 so that importing a subpackage that needs no JAX (``packline.deploy.runtime``, the
-policy runtime a machine hosts) does not load it.
+policy runtime a machine hosts) does not load it. Importing ``packline`` sets one XLA
+CPU option before JAX starts (:mod:`packline.xla_options`: one line's loops compiled
+as single kernels); it touches only the environment variable ``XLA_FLAGS``.
 """
 
 from __future__ import annotations
 
 import importlib
 from typing import Any
+
+from packline import xla_options
+
+xla_options.apply()
 
 __version__ = "0.1.0"
 __all__ = ["EnvConfig", "EnvParams", "make_params", "__version__"]

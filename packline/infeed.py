@@ -67,7 +67,8 @@ def push(q: Infeed, put, det) -> tuple[Infeed, jnp.ndarray]:
     dropped = put & full
     slot = jnp.where(store, jnp.mod(q.pushed, cap), cap)  # out of range: no write
     det = jnp.broadcast_to(jnp.asarray(det, jnp.int32), (2,))
-    ring = q.det.at[jnp.arange(2), slot].set(det, mode="drop")
+    # a select, not a scatter (see products.insert): the ring's slot of each lane
+    ring = jnp.where(jnp.arange(cap)[None, :] == slot[:, None], det[:, None], q.det)
     new = q.replace(
         det=ring,
         pushed=q.pushed + store,

@@ -61,8 +61,13 @@ def insert(pool: ProductPool, put, det, lane, warm):
     taken = put & pool.active[slot]
     idx = jnp.where(put & ~taken, slot, cap)  # out of range: dropped (slots are distinct)
 
+    slots = jnp.arange(cap)
+
     def write(field, values):
-        return field.at[idx].set(values, mode="drop")
+        values = jnp.broadcast_to(jnp.asarray(values, field.dtype), idx.shape)
+        for j in range(idx.shape[0]):  # distinct slots: a select per item, no scatter
+            field = jnp.where(slots == idx[j], values[j], field)
+        return field
 
     pool = pool.replace(
         active=write(pool.active, True),

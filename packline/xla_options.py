@@ -1,0 +1,78 @@
+"""The XLA CPU option the line is compiled with: one line's loops as single kernels.
+
+XLA's CPU runtime runs a program as a sequence of thunks, one per fused kernel,
+at about 70-130 ns of dispatch each. One line's tick is about 250 tiny kernels
+(a few hundred bytes each), so dispatch, not arithmetic, set one line's speed:
+0.37 ms per simulated second, against SimPy's 0.52. XLA hoists a ``while`` loop
+whose one iteration reads and writes fewer than
+``xla_cpu_small_while_loop_byte_threshold`` bytes into one call compiled as a
+single function, with no dispatch inside; its default, 1,024 bytes, leaves the
+tick (about 65 KB an iteration) out. At :data:`SMALL_LOOP_BYTES` the tick loop,
+the warm-up and a rule's whole episode loop of one line are single kernels
+(0.06-0.09 ms per simulated second), while batched lines (tens of KB per line)
+and the trainer keep the multi-threaded thunk runtime, where they are faster.
+
+Bits: the env's integer and float arithmetic gives the same bits either way (the
+golden replays and the one-by-one against batched hash check it). A matrix-vector
+``dot`` does not: inside a hoisted loop XLA emits its own GEMV, which sums in
+another order than the runtime's. A policy's episode loop therefore stays out:
+the shipped policy's (its actor's weights alone are about 94 KB) reads about
+190 KB an iteration, above the threshold, so its dots run as before and its
+replays keep their bits. ``tests/packline/test_xla_options.py`` checks which
+loops are hoisted.
+
+The option is process-wide and read when JAX starts its CPU backend, so
+:func:`apply` runs when ``packline`` is imported, before any computation. It
+does nothing when ``XLA_FLAGS`` already sets ``xla_backend_extra_options`` (a
+user's choice is kept), when ``PACKLINE_XLA_OPTIONS=off``, or when a backend has
+already started (then it is too late, and one line runs at the thunk runtime's
+speed, with the same bits).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import MutableMapping
+
+__all__ = ["SMALL_LOOP_OPTION", "SMALL_LOOP_BYTES", "FLAG", "apply", "backend_started"]
+
+SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+# Between one line's tick loop (60-70 KB an iteration) and a shipped policy's
+# episode loop (180-210 KB); measured with tests/packline/test_xla_options.py.
+SMALL_LOOP_BYTES = 100_000
+FLAG = f"--xla_backend_extra_options={SMALL_LOOP_OPTION}={SMALL_LOOP_BYTES}"
+OFF_VARIABLE = "PACKLINE_XLA_OPTIONS"
+
+
+def backend_started() -> bool:
+    """Whether JAX has already started a backend (XLA has read its flags)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+    except ImportError:  # another JAX layout: assume the worst, change nothing
+        return True
+    started = getattr(xla_bridge, "backends_are_initialized", None)
+    return True if started is None else bool(started())
+
+
+def apply(environ: MutableMapping[str, str] | None = None) -> bool:
+    """Add :data:`FLAG` to ``XLA_FLAGS`` unless the user set backend options.
+
+    Args:
+        environ: the environment to edit (``os.environ`` when None).
+
+    Returns:
+        True when the flag was added; False when it was already there, the user's
+        ``XLA_FLAGS`` sets ``xla_backend_extra_options``, ``PACKLINE_XLA_OPTIONS``
+        is ``off``, or a JAX backend has already started.
+    """
+    environ = os.environ if environ is None else environ
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get(OFF_VARIABLE, "").lower() == "off" or "xla_backend_extra_options" in flags:
+        return False
+    if backend_started():
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    return True
