@@ -9,15 +9,16 @@ whose one iteration reads and writes fewer than
 single function, with no dispatch inside; its default, 1,024 bytes, leaves the
 tick (about 65 KB an iteration) out. At :data:`SMALL_LOOP_BYTES` the tick loop,
 the warm-up and a rule's whole episode loop of one line are single kernels
-(0.06-0.09 ms per simulated second), while batched lines (tens of KB per line)
-and the trainer keep the multi-threaded thunk runtime, where they are faster.
+(0.04-0.09 ms per simulated second, from 0.37), while batched lines (tens of KB
+per line) and the trainer keep the multi-threaded thunk runtime, where they are
+faster.
 
 Bits: the env's integer and float arithmetic gives the same bits either way (the
 golden replays and the one-by-one against batched hash check it). A matrix-vector
 ``dot`` does not: inside a hoisted loop XLA emits its own GEMV, which sums in
 another order than the runtime's. A policy's episode loop therefore stays out:
-the shipped policy's (its actor's weights alone are about 94 KB) reads about
-190 KB an iteration, above the threshold, so its dots run as before and its
+the shipped policy's (its actor's weights alone are about 94 KB) accesses
+180-210 KB an iteration, above the threshold, so its dots run as before and its
 replays keep their bits. ``tests/packline/test_xla_options.py`` checks which
 loops are hoisted.
 
