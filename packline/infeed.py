@@ -67,7 +67,7 @@ def push(q: Infeed, put, det) -> tuple[Infeed, jnp.ndarray]:
     dropped = put & full
     slot = jnp.where(store, jnp.mod(q.pushed, cap), cap)  # out of range: no write
     det = jnp.broadcast_to(jnp.asarray(det, jnp.int32), (2,))
-    # a select, not a scatter (see products.insert): the ring's slot of each lane
+    # each lane's ring slot by a select, not a scatter (as products.insert; packline.xla_options)
     ring = jnp.where(jnp.arange(cap)[None, :] == slot[:, None], det[:, None], q.det)
     new = q.replace(
         det=ring,

@@ -63,9 +63,10 @@ def insert(pool: ProductPool, put, det, lane, warm):
 
     slots = jnp.arange(cap)
 
-    def write(field, values):
+    def write(field, values):  # a select per item (distinct slots), not a scatter: a loop
+        # that holds a scatter is never compiled as one kernel (packline.xla_options)
         values = jnp.broadcast_to(jnp.asarray(values, field.dtype), idx.shape)
-        for j in range(idx.shape[0]):  # distinct slots: a select per item, no scatter
+        for j in range(idx.shape[0]):
             field = jnp.where(slots == idx[j], values[j], field)
         return field
 

@@ -236,16 +236,6 @@ def minibatch_indices(
     return jnp.swapaxes(blocks.reshape(shards, m, per // m), 0, 1).reshape(m, -1)
 
 
-def shard_minibatches(
-    key: jax.Array, batch: Batch, config: PPOConfig, shards: int, per_device: bool = False
-) -> Batch:
-    """The minibatches of `minibatch_indices`, gathered: `Batch` with leading axes
-    [num_minibatches, minibatch_size] (with `per_device`, [num_minibatches,
-    minibatch_size / shards])."""
-    idx = minibatch_indices(key, config, shards, per_device)
-    return jax.tree_util.tree_map(lambda x: x[idx], batch)
-
-
 def epoch(
     carry,
     _,
@@ -570,7 +560,7 @@ def line_shards(config: PPOConfig) -> int:
 
     All devices: every process's (`jax.devices()`), the local ones in a
     single-process run. The lines (N) and each device's share of every minibatch
-    (see `shard_minibatches`) must divide evenly by the device count.
+    (see `minibatch_indices`) must divide evenly by the device count.
     """
     n = jax.device_count()
     even = config.num_envs % n == 0 and (config.batch_size // n) % config.num_minibatches == 0

@@ -307,7 +307,7 @@ def test_terminal_values_only_where_done():
 
 
 @pytest.mark.parametrize("shards", [1, 2, 4])
-def test_shard_minibatches_keep_each_device_block_apart(shards):
+def test_minibatch_indices_keep_each_device_block_apart(shards):
     cfg = TINY.replace(num_envs=8, rollout_len=4, num_minibatches=2)  # batch 32
     b = cfg.batch_size
     batch = ppo.Batch(
@@ -317,7 +317,12 @@ def test_shard_minibatches_keep_each_device_block_apart(shards):
         advantages=jnp.arange(b),
         returns=jnp.arange(b),
     )
-    mb = ppo.shard_minibatches(jax.random.PRNGKey(0), batch, cfg, shards)
+
+    def gather(key):  # the minibatches as each SGD step gathers them (ppo.epoch)
+        idx = ppo.minibatch_indices(key, cfg, shards)
+        return jax.tree_util.tree_map(lambda x: x[idx], batch)
+
+    mb = gather(jax.random.PRNGKey(0))
     idx = np.asarray(mb.log_prob)
     assert idx.shape == (cfg.num_minibatches, cfg.minibatch_size)
     assert sorted(idx.ravel()) == list(range(b))  # every sample once per epoch
@@ -328,7 +333,7 @@ def test_shard_minibatches_keep_each_device_block_apart(shards):
     for m in range(cfg.num_minibatches):  # an equal share of each block, in block order
         np.testing.assert_array_equal(idx[m] // per, share)
     assert not np.array_equal(idx.ravel(), np.arange(b))  # shuffled
-    other = ppo.shard_minibatches(jax.random.PRNGKey(1), batch, cfg, shards)
+    other = gather(jax.random.PRNGKey(1))
     assert not np.array_equal(np.asarray(other.log_prob), idx)
 
 
