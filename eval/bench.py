@@ -2,13 +2,14 @@
 
 Usage:
     python -m eval.bench [--json OUT] [--quick] [--no-peers]    # the table of every figure
-    python -m eval.bench --lines 1024 [--steps 30] [--repeats 3] [--devices N]   # one figure
+    python -m eval.bench --lines 1024 [--steps 30] [--repeats 3] [--devices N] [--one-at-a-time]
     python -m eval.bench --trainer [--repeats 5]
     python -m eval.bench --paired 9    # our updates and brax's, timed in turns
 
 The table: simulated seconds per wall second of 1, 64, 1024 and 4096 vmapped lines
 (every step one control second, 20 ticks at the default dt, observation computed;
-lines split over the host's XLA devices, one per core by default); the paper's
+lines split over the host's XLA devices, one per core by default), and of 1024
+lines run one at a time on each device (``packline.episode.over_lines``); the paper's
 computation time (wall ms per simulated second of one line replaying a validation
 trace) for the baseline and the shipped policy; the SimPy reference model's on the
 same run (:mod:`eval.peers.simpy_line`); env steps per second of our PPO update, of brax's
@@ -53,10 +54,15 @@ from train import ppo, rollout
 from train.config import PPOConfig
 
 
-def _roll(params, steps: int):
+def _roll(params, steps: int, mesh: Mesh | None = None):
     """Jitted ``roll(state [N], actions [N, steps]) -> (state, checksum [N])``: ``steps``
     control steps of every line (``packline.episode``'s loop), the observation and reward
-    folded into a checksum so that neither is optimised away."""
+    folded into a checksum so that neither is optimised away.
+
+    With ``mesh``, each device runs its block of lines one line at a time
+    (``episode.over_lines(one_at_a_time=True)`` under ``jax.shard_map``); without, the
+    lines are vmapped (split over the devices by their input sharding).
+    """
 
     def one(state, actions):
         def act(s, p):
@@ -67,7 +73,14 @@ def _roll(params, steps: int):
 
         return episode.fold_steps(env.step, state, params, act, steps, fold, jnp.float32(0))
 
-    return jax.jit(jax.vmap(one))
+    if mesh is None:
+        return jax.jit(episode.over_lines(one))
+    lines = P(mesh.axis_names[0])
+    each = episode.over_lines(one, one_at_a_time=True)
+    program = jax.shard_map(  # the devices' blocks branch apart (each line's own skips)
+        each, mesh=mesh, in_specs=(lines, lines), out_specs=lines, check_vma=False
+    )
+    return jax.jit(program)
 
 
 def _median_wall(step, carry, repeats: int) -> tuple[float, float]:
@@ -85,10 +98,14 @@ def _median_wall(step, carry, repeats: int) -> tuple[float, float]:
     return median, max(first - median, 0.0)
 
 
-def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
+def benchmark(
+    lines: int, steps: int, repeats: int, dt: float = 0.05, one_at_a_time: bool = False
+) -> dict:
     """Median simulated seconds per wall second (and line-ticks per second).
 
-    The lines are split over as many host devices as divide them (one for one line).
+    The lines are split over as many host devices as divide them (one for one line);
+    each device steps its block vmapped, or with ``one_at_a_time`` line after line
+    (see :func:`_roll`).
     """
     params = env.make_params(dt=dt)
     devices = jax.devices()
@@ -102,12 +119,13 @@ def benchmark(lines: int, steps: int, repeats: int, dt: float = 0.05) -> dict:
         jax.random.uniform(jax.random.PRNGKey(1), (lines, steps), minval=-0.2, maxval=0.1),
         NamedSharding(mesh, P("lines", None)),
     )
-    roll = _roll(params, steps)
+    roll = _roll(params, steps, mesh if one_at_a_time else None)
     wall, compile_s = _median_wall(lambda s: roll(s, actions)[0], state, repeats)
     sim_s = lines * steps * params.cfg.control_s
     return dict(
         lines=lines,
         devices=use,
+        one_at_a_time=one_at_a_time,
         dt=dt,
         wall_s=wall,
         compile_s=compile_s,
@@ -264,6 +282,8 @@ def computation_time(controller: str, trace_path: str, repeats: int, log_dir=Non
 
 
 LINE_COUNTS = ("1", "64", "1024", "4096")
+# Line counts also timed one line at a time on each device (episode.over_lines).
+ONE_AT_A_TIME_COUNTS = ("1024",)
 # brax's training steps in the paired timing (one epoch each; the first compiles).
 PAIRED_UPDATES = 10
 # The batched tick's hand-counted limit on 2 cores (results/tick_limit.md).
@@ -297,17 +317,22 @@ def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> di
     """Every figure of the table, in one run (see the module docstring)."""
     steps = 5 if quick else 30
     trace = str(tr.suite_trace_paths("validation")[0])
-    stages = [*(f"lines {n}" for n in LINE_COUNTS), "computation time", "trainer", "deploy"]
+    stages = [f"lines {n}" for n in LINE_COUNTS]
+    stages += [f"lines {n} one at a time" for n in ONE_AT_A_TIME_COUNTS]
+    stages += ["computation time", "trainer", "deploy"]
     stages += [] if quick else ["two processes"]
     stages += ["simpy", "brax", "sb3"] if peers else []
     bar = tqdm(stages, desc="bench", file=sys.stderr, disable=not progress)
     out: dict = {"sim_seconds_per_wall_second": {}, "ms_per_sim_s": {}, "compile_s": {}}
+    out["sim_seconds_per_wall_second_one_at_a_time"] = {}
     it = iter(bar)
-    for n in LINE_COUNTS:
+    runs = [(n, False) for n in LINE_COUNTS] + [(n, True) for n in ONE_AT_A_TIME_COUNTS]
+    for n, each in runs:
         next(it)
-        r = benchmark(int(n) if not quick else min(int(n), 64), steps, repeats)
-        out["sim_seconds_per_wall_second"][n] = r["sim_s_per_wall_s"]
-        out["compile_s"][f"lines {n}"] = r["compile_s"]
+        r = benchmark(int(n) if not quick else min(int(n), 64), steps, repeats, one_at_a_time=each)
+        key = "sim_seconds_per_wall_second" + ("_one_at_a_time" if each else "")
+        out[key][n] = r["sim_s_per_wall_s"]
+        out["compile_s"][f"lines {n}" + (" one at a time" if each else "")] = r["compile_s"]
     next(it)
     with tempfile.TemporaryDirectory() as tmp:
         for c in ("baseline", "rl"):
@@ -329,8 +354,7 @@ def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> di
         if peers:
             out.update(_peers(it, tmp, trace, quick, repeats, parts))
     bar.close()
-    best = max(v for k, v in out["sim_seconds_per_wall_second"].items() if int(k) >= 1024)
-    out["fraction_of_tick_limit"] = best / TICK_LIMIT_SIM_S_PER_S
+    out["fraction_of_tick_limit"] = _best_batched(out) / TICK_LIMIT_SIM_S_PER_S
     out["ratios"] = ratios(out)
     out["targets"] = targets(out)
     out["quick"] = quick
@@ -417,14 +441,20 @@ def ratios(r: dict) -> dict:
     }
 
 
+def _best_batched(r: dict) -> float:
+    """The run's best simulated s per wall s at 1,024 lines or more, either layout (an
+    older bench JSON has the vmapped figures alone)."""
+    figures = {**r["sim_seconds_per_wall_second"]}
+    each = r.get("sim_seconds_per_wall_second_one_at_a_time") or {}
+    return max(max(v, each.get(k, v)) for k, v in figures.items() if int(k) >= 1024)
+
+
 def _figure(r: dict, name: str):
     """The run's value of one target's figure (None where it was not measured)."""
     rt, dep = r["ratios"], r.get("deploy") or {}
     trip = dep.get("round_trip_ms") or {}
     values = {
-        "sim_s_per_wall_s_1024": max(
-            v for k, v in r["sim_seconds_per_wall_second"].items() if int(k) >= 1024
-        ),
+        "sim_s_per_wall_s_1024": _best_batched(r),
         "ms_per_sim_s_baseline": r["ms_per_sim_s"].get("baseline"),
         "ms_per_sim_s_rl": r["ms_per_sim_s"].get("rl"),
         "simpy_over_ours_baseline": rt["simpy_over_ours_baseline"],
@@ -460,6 +490,9 @@ def format_table(r: dict) -> str:
     lines = [f"{'figure':<52} {'value':>14}"]
     for n in LINE_COUNTS:
         lines.append(f"{'simulated s per wall s, ' + n + ' lines':<52} {_fmt(sim[n]):>14}")
+    for n, v in (r.get("sim_seconds_per_wall_second_one_at_a_time") or {}).items():
+        label = f"simulated s per wall s, {n} lines, one at a time"
+        lines.append(f"{label:<52} {_fmt(v):>14}")
     for c in ("baseline", "rl"):
         lines.append(f"{'ms per simulated s, one line, ' + c:<52} {_fmt(ms[c], '.3f'):>14}")
     lines.append(f"{'ms per simulated s, SimPy model (baseline run)':<52} "
@@ -528,6 +561,11 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--devices", type=int, default=None, help="XLA host devices (default: cores)")
+    p.add_argument(
+        "--one-at-a-time",
+        action="store_true",
+        help="with --lines: each device runs its lines one after another, not vmapped",
+    )
     p.add_argument("--trainer", action="store_true", help="time PPO updates of the defaults")
     p.add_argument(
         "--paired",
@@ -542,6 +580,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.one_at_a_time and args.lines is None:
+        p.error("--one-at-a-time times one figure: give --lines too")
     if args.trainer:
         r = trainer_benchmark(args.repeats)
         print(
@@ -567,9 +607,10 @@ def main(argv=None) -> int:
             print(f"  turn: ours {a:.3f}  brax {b:.3f}  env {e:.3f}")
         return 0
     if args.lines is not None:
-        r = benchmark(args.lines, args.steps, args.repeats, args.dt)
+        r = benchmark(args.lines, args.steps, args.repeats, args.dt, args.one_at_a_time)
+        layout = "one at a time" if args.one_at_a_time else "vmapped"
         print(
-            f"{r['lines']} lines on {r['devices']} device(s), dt={r['dt']} s: "
+            f"{r['lines']} lines ({layout}) on {r['devices']} device(s), dt={r['dt']} s: "
             f"{r['sim_s_per_wall_s']:,.0f} simulated s per wall s "
             f"({r['line_ticks_per_s']:,.0f} line-ticks/s; median of {args.repeats} x "
             f"{args.steps} s: {r['wall_s']:.2f} s; compilation {r['compile_s']:.1f} s apart)"

@@ -83,3 +83,26 @@ def final_state(env, params, act: Act, n_steps, key):
     """
     state = env.reset(key, params)
     return fold_steps(env.step, state, params, act, n_steps, lambda c, s: c, ())[0]
+
+
+def over_lines(fn, one_at_a_time: bool = False):
+    """``fn`` over a leading line axis of every argument (and of every output).
+
+    Args:
+        fn: a one-line function of arrays (a roll, an episode).
+        one_at_a_time: False: ``jax.vmap`` (one program steps every line together,
+            what the trainer's batched policy wants). True: ``lax.map``, one line
+            after another, each in the one-line program: its loops are single
+            kernels (:mod:`packline.xla_options`) that skip each tick's idle stages
+            (:mod:`packline.gates`), where a vmapped batch runs every stage of every
+            line on the kernel-per-fusion runtime. Same bits either way (a line's
+            result does not depend on the others); one at a time is the faster for
+            the line alone and for a batch of rule-driven lines on each device
+            (``results/tick_limit.md``).
+
+    Returns:
+        The batched function.
+    """
+    if not one_at_a_time:
+        return jax.vmap(fn)
+    return lambda *args: jax.lax.map(lambda a: fn(*a), args)

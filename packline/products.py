@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+from packline.gates import GATE_MAX_BATCH, when_any
 from packline.metrics import by_tag
 from packline.timing import Ticks
 
@@ -54,7 +55,18 @@ def insert(pool: ProductPool, put, det, lane, warm):
     Returns:
         (pool, overflow): overflow is int32 [2] by tag, items that found their ring
         slot still occupied (counted lost by the caller, never silently dropped).
+        Skipped (:func:`packline.gates.when_any`) when no item enters.
     """
+
+    def idle(pool, *_):
+        return pool, jnp.zeros((2,), jnp.int32)
+
+    args = (pool, put, det, lane, warm)
+    return when_any(jnp.any(put), _insert, idle, *args, max_batch=GATE_MAX_BATCH)
+
+
+def _insert(pool: ProductPool, put, det, lane, warm):
+    """:func:`insert`, run whether or not an item enters."""
     cap = pool.active.shape[0]
     order = jnp.cumsum(put.astype(jnp.int32)) - 1
     slot = jnp.mod(pool.head + order, cap)

@@ -13,21 +13,18 @@ scheduler unassigned (see :func:`picks`).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from flax import struct
 
 from packline import boxes as bx
 from packline.belts import box_x, travel_at
 from packline.config import N_ROBOTS, EnvParams
+from packline.gates import GATE_MAX_BATCH, when_any
 from packline.metrics import by_tag
 from packline.timing import Ticks
 
 FAR = 2**30
 PLACE_TOL = 1e-4  # m: float tolerance of the executed place-window check
-# Lines in a batch above which the per-tick gates of work that some line nearly always
-# has (places, picks, the planner) run without their cond (see :func:`when_any`).
-GATE_MAX_BATCH = 8
 
 
 @struct.dataclass
@@ -80,48 +77,6 @@ def init(queue: int) -> Robots:
     )
 
 
-def when_any(active, fn, idle, *operands, max_batch=None):
-    """``fn(*operands)`` where ``active``, else ``idle(*operands)``, decided per batch.
-
-    ``idle`` must return exactly what ``fn`` returns for a line whose ``active`` is
-    False (a skip of work that would change nothing), so the result has the same
-    bits either way. Unbatched, this is a ``lax.cond`` on ``active``; under ``vmap``
-    the decision is taken once for the whole batch (``fn`` runs, vmapped, when any
-    line is active), where a batched ``cond`` would run both branches on every line.
-
-    Args:
-        active: bool [] whether this line has work for ``fn``.
-        fn, idle: functions of ``operands`` returning the same structure.
-        *operands: pytrees of arrays (all inputs: nothing batched may be closed over).
-        max_batch: int or None. A batch of more lines runs ``fn`` with no ``cond``
-            (for work that some line of a large batch nearly always has, where the
-            ``cond`` would only add its copies); the bits are the same either way.
-
-    Returns:
-        The output of ``fn`` (or ``idle``).
-    """
-
-    @jax.custom_batching.custom_vmap
-    def gate(active, operands):
-        return jax.lax.cond(active, lambda o: fn(*o), lambda o: idle(*o), operands)
-
-    @gate.def_vmap
-    def rule(axis_size, in_batched, active, operands):
-        axes = tuple(jax.tree.map(lambda b: 0 if b else None, in_batched[1]))
-
-        def batched(f):
-            return lambda o: jax.vmap(f, in_axes=axes, axis_size=axis_size)(*o)
-
-        if max_batch is not None and axis_size > max_batch:
-            out = batched(fn)(operands)
-            return out, jax.tree.map(lambda _: True, out)
-        pred = jnp.any(active) if in_batched[0] else active
-        out = jax.lax.cond(pred, batched(fn), batched(idle), operands)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return gate(active, tuple(operands))
-
-
 def window(params: EnvParams):
     """Place windows of the four robots, float32 [4] each (lo, hi)."""
     return params.robot_x - params.place_half, params.robot_x + params.place_half
@@ -161,18 +116,35 @@ def _head(rb: Robots, field):
     return jnp.take_along_axis(field, jnp.mod(rb.q_head, q)[:, None], axis=1)[:, 0]
 
 
+def _pick_due(rb: Robots, tick) -> jnp.ndarray:
+    """Robots with a booked pick at ``tick``, bool [4]."""
+    return (rb.q_tail > rb.q_head) & (_head(rb, rb.q_pick) == tick)
+
+
 def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     """Booked picks due at ``tick`` move to the robots' hands.
 
     A robot still holding a product (a re-plan ran into its next cycle) skips the
     pick: that booking is cancelled, its slot released and its product handed back
-    to the scheduler as unassigned.
+    to the scheduler as unassigned. Skipped (:func:`packline.gates.when_any`) on
+    ticks with no pick due.
 
     Returns:
         (robots, boxes, bounced): bounced has bool [4] and the products' detection
         ticks, lanes and tags (int32 [4], int32 [4], bool [4]).
     """
-    due = (rb.q_tail > rb.q_head) & (_head(rb, rb.q_pick) == tick)
+
+    def idle(rb, boxes, *_):
+        none = jnp.zeros((N_ROBOTS,), bool)
+        return rb, boxes, (none, _head(rb, rb.q_det), _head(rb, rb.q_lane), _head(rb, rb.q_warm))
+
+    due = jnp.any(_pick_due(rb, tick))
+    return when_any(due, _picks, idle, rb, boxes, tick, params, tk, max_batch=GATE_MAX_BATCH)
+
+
+def _picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
+    """:func:`picks`, run whether or not a pick is due."""
+    due = _pick_due(rb, tick)
     bounce = due & rb.hand
     take = due & ~rb.hand
     box = _head(rb, rb.q_box)
@@ -197,12 +169,26 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
 def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Ticks):
     """Execute the places due at ``tick``, robots in order (bottoms first).
 
+    Skipped (:func:`packline.gates.when_any`) on ticks with no place due.
+
     Returns:
         (robots, boxes, packed, invalidated, committed): int32 [2] counts by tag;
         ``committed`` counts invalidated places that were planned for an instant up
         to their creation + gamma + delta (the planned delay's guarantee: zero with
         jitter off).
     """
+
+    def idle(rb, boxes, *_):
+        zero = jnp.zeros((2,), jnp.int32)
+        return rb, boxes, zero, zero, zero
+
+    due = jnp.any(rb.hand & ~rb.pending & (rb.hand_place == tick))
+    args = (rb, boxes, travel, tick, params, tk)
+    return when_any(due, _places, idle, *args, max_batch=GATE_MAX_BATCH)
+
+
+def _places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Ticks):
+    """:func:`places`, run whether or not a place is due."""
     horizon = tk.delay_steps * params.cfg.ticks_per_step
     lo, hi = window(params)
     packed = jnp.zeros((2,), jnp.int32)
@@ -234,7 +220,7 @@ def places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Tic
 def replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams, tk: Ticks):
     """Re-plan the first robot with an invalidated place (one per tick).
 
-    Skipped (:func:`when_any`) while no robot has one: that re-plan changes nothing.
+    Skipped (:func:`packline.gates.when_any`) while no robot has one: that re-plan changes nothing.
 
     Returns:
         (robots, boxes, replanned, rejected): int32 [2] counts by tag.

@@ -43,6 +43,7 @@ from flax import struct
 from packline import infeed as ifd
 from packline import rng
 from packline.config import EnvConfig, EnvParams, default_scenario
+from packline.gates import GATE_MAX_BATCH, when_any
 from packline.timing import to_ticks
 
 WARM_JITTER = 0.03  # relative interarrival jitter of the steady warm-up inflow
@@ -348,6 +349,21 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
     return whole.astype(jnp.int32), exact - whole, used
 
 
+def _next_gaps(arrive, state: InflowState, g, params: EnvParams):
+    """:func:`_gap_ticks`, drawn only on ticks where a lane's generator emits.
+
+    The draws are read only where ``arrive`` (bool [2]), so on the other ticks they
+    are skipped (:func:`packline.gates.when_any`) and zeros stand in, unread.
+    """
+
+    def unread(*_):
+        zero = jnp.zeros((2,), jnp.float32)
+        return jnp.zeros((2,), jnp.int32), zero, zero
+
+    args = (state, g, params)
+    return when_any(jnp.any(arrive), _gap_ticks, unread, *args, max_batch=GATE_MAX_BATCH)
+
+
 def _source(state: InflowState, g, params: EnvParams):
     """Products the source emits at generator tick ``g`` (their detection tick).
 
@@ -378,7 +394,7 @@ def _source(state: InflowState, g, params: EnvParams):
         rec_head = sp.rec_ticks[kind.rec, lanes, at] - to_ticks(kind.rec_start_s, dt)
         rec_arrive = (rec_head <= g) & (ptr < sp.rec_len[kind.rec])
         emit = jnp.where(~warm & kind.use_rec, rec_arrive, emit)
-    gap, frac, used = _gap_ticks(state, g, params)
+    gap, frac, used = _next_gaps(gen_arrive, state, g, params)
     next_tick = jnp.where(gen_arrive, g + gap, state.next_tick)
     frac = jnp.where(gen_arrive, frac, state.frac)
     t_g = jnp.asarray(g).astype(jnp.float32) * dt

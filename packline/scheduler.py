@@ -23,6 +23,7 @@ from packline import rng
 from packline import robots as rbt
 from packline.belts import travel_at
 from packline.config import N_ROBOTS, EnvParams
+from packline.gates import GATE_MAX_BATCH, when_any
 from packline.timing import Ticks
 
 _STREAM_JITTER = 100
@@ -100,7 +101,7 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
 def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
     """All planning attempts of one tick (``cfg.plan_attempts``, sequential).
 
-    Skipped (:func:`packline.robots.when_any`) while the pool has no eligible product:
+    Skipped (:func:`packline.gates.when_any`) while the pool has no eligible product:
     every attempt then changes nothing (no booking, no reservation, no ``last_try``).
     """
 
@@ -108,7 +109,7 @@ def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tick
         return pool, rb, boxes
 
     eligible = jnp.any(pool.active & (tick >= pool.det + tk.plan))
-    return rbt.when_any(
+    return when_any(
         eligible,
         _plan,
         idle,
@@ -121,12 +122,27 @@ def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tick
         seed,
         params,
         tk,
-        max_batch=rbt.GATE_MAX_BATCH,
+        max_batch=GATE_MAX_BATCH,
     )
 
 
 def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
-    """:func:`plan`'s attempts, run whether or not a product is eligible."""
+    """:func:`plan`'s attempts, run whether or not a product is eligible.
+
+    An attempt is skipped when it would fail again: every eligible product was
+    already tried this tick and no attempt of this tick booked (so robots and boxes
+    are as they were at each of those tries, and the product it would take fails as
+    it did, changing nothing: its ``last_try`` is already this tick).
+    """
+
+    def idle(pool, rb, boxes, *_):
+        return pool, rb, boxes
+
+    booked = jnp.bool_(False)
     for _ in range(params.cfg.plan_attempts):
-        pool, rb, boxes = attempt(pool, rb, boxes, table, offset, tick, seed, params, tk)
+        untried = jnp.any(pool.active & (tick >= pool.det + tk.plan) & (pool.last_try != tick))
+        tail = jnp.sum(rb.q_tail)
+        args = (pool, rb, boxes, table, offset, tick, seed, params, tk)
+        pool, rb, boxes = when_any(untried | booked, attempt, idle, *args, max_batch=GATE_MAX_BATCH)
+        booked = booked | (jnp.sum(rb.q_tail) != tail)
     return pool, rb, boxes

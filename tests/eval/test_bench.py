@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
+from jax.sharding import Mesh
 
 from eval import bench
+from packline import env
 from train.config import PPOConfig
 
 
@@ -109,6 +114,42 @@ def test_paired_timing_refuses_too_few_updates(capsys):
     with pytest.raises(SystemExit) as err:
         bench.main(["--paired", "2"])
     assert err.value.code == 2 and "--paired must be >= 3" in capsys.readouterr().err
+
+
+def test_the_batched_target_reads_the_faster_layout():
+    r = {
+        "sim_seconds_per_wall_second": {
+            "1": 900.0,
+            "64": 9_000.0,
+            "1024": 25_000.0,
+            "4096": 26_000.0,
+        },
+        "sim_seconds_per_wall_second_one_at_a_time": {"1024": 70_000.0},
+        "ms_per_sim_s": {"baseline": 0.04, "rl": 0.09},
+        "compile_s": {},
+        "train_env_steps_per_s": None,
+    }
+    r["fraction_of_tick_limit"] = 0.0
+    r["ratios"] = bench.ratios(r)
+    r["targets"] = bench.targets(r)
+    batched = next(t for t in r["targets"] if t["name"] == "sim_s_per_wall_s_1024")
+    assert batched["value"] == 70_000.0 and batched["met"] is True
+    assert bench._best_batched({"sim_seconds_per_wall_second": {"1024": 5.0, "4096": 7.0}}) == 7.0
+    text = bench.format_table(r)
+    assert "1024 lines, one at a time" in text and "70,000" in text
+
+
+def test_one_at_a_time_gives_the_bits_of_the_vmapped_lines():
+    params = env.make_params()
+    state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(2), 2), params
+    )
+    actions = jnp.array([[-0.2, 0.1, 0.0], [0.05, -0.1, 0.1]])
+    vmapped = bench._roll(params, 3)(state, actions)
+    mesh = Mesh(jax.devices()[:1], ("lines",))
+    each = bench._roll(params, 3, mesh)(state, actions)
+    for a, b in zip(jax.tree_util.tree_leaves(vmapped), jax.tree_util.tree_leaves(each)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
 def test_one_line_runs_on_one_device():
