@@ -8,8 +8,8 @@ Usage:
 
 The table: simulated seconds per wall second of 1, 64, 1024 and 4096 vmapped lines
 (every step one control second, 20 ticks at the default dt, observation computed;
-lines split over the host's XLA devices, one per core by default), and of 1024
-lines run one at a time on each device (``packline.episode.over_lines``); the paper's
+lines split over the host's XLA devices, one per core by default), and of 1024 and
+4096 lines run one at a time on each device (``packline.episode.over_lines``); the paper's
 computation time (wall ms per simulated second of one line replaying a validation
 trace) for the baseline and the shipped policy; the SimPy reference model's on the
 same run (:mod:`eval.peers.simpy_line`); env steps per second of our PPO update, of brax's
@@ -283,7 +283,7 @@ def computation_time(controller: str, trace_path: str, repeats: int, log_dir=Non
 
 LINE_COUNTS = ("1", "64", "1024", "4096")
 # Line counts also timed one line at a time on each device (episode.over_lines).
-ONE_AT_A_TIME_COUNTS = ("1024",)
+ONE_AT_A_TIME_COUNTS = ("1024", "4096")
 # brax's training steps in the paired timing (one epoch each; the first compiles).
 PAIRED_UPDATES = 10
 # The batched tick's hand-counted limit on 2 cores (results/tick_limit.md).
