@@ -444,9 +444,9 @@ def ratios(r: dict) -> dict:
 def _best_batched(r: dict) -> float:
     """The run's best simulated s per wall s at 1,024 lines or more, either layout (an
     older bench JSON has the vmapped figures alone)."""
-    figures = {**r["sim_seconds_per_wall_second"]}
     each = r.get("sim_seconds_per_wall_second_one_at_a_time") or {}
-    return max(max(v, each.get(k, v)) for k, v in figures.items() if int(k) >= 1024)
+    figures = [*r["sim_seconds_per_wall_second"].items(), *each.items()]
+    return max(v for k, v in figures if int(k) >= 1024)
 
 
 def _figure(r: dict, name: str):

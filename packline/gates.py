@@ -1,9 +1,10 @@
 """Skipping work that would change nothing: a ``cond`` decided per line or per batch.
 
-A tick's stages (places, picks, re-plans, plan attempts, the pool's insert) have
-nothing to do on most ticks of one line. :func:`when_any` runs such a stage only
-where it has work, with the same bits either way: ``idle`` returns exactly what the
-stage returns when it has none. One line's loops are single kernels
+A tick's stages (places, picks, re-plans, plan attempts, the pool's insert, the
+inflow's gap draws) have nothing to do on most ticks of one line. :func:`when_any`
+runs such a stage only where it has work, with the same bits either way: ``idle``
+returns what the stage returns when it has none (or, for the gap draws, values the
+caller reads only where there is work). One line's loops are single kernels
 (:mod:`packline.xla_options`), where a ``cond`` is a plain branch, so the skips pay
 there; a large batch nearly always has some line with work, so there the stage runs
 vmapped with no ``cond`` (``max_batch``).
@@ -25,10 +26,11 @@ def when_any(active, fn, idle, *operands, max_batch=None):
     """``fn(*operands)`` where ``active``, else ``idle(*operands)``, decided per batch.
 
     ``idle`` must return exactly what ``fn`` returns for a line whose ``active`` is
-    False (a skip of work that would change nothing), so the result has the same
-    bits either way. Unbatched, this is a ``lax.cond`` on ``active``; under ``vmap``
-    the decision is taken once for the whole batch (``fn`` runs, vmapped, when any
-    line is active), where a batched ``cond`` would run both branches on every line.
+    False (a skip of work that would change nothing), or outputs that the caller
+    leaves unread for such a line, so the result has the same bits either way.
+    Unbatched, this is a ``lax.cond`` on ``active``; under ``vmap`` the decision is
+    taken once for the whole batch (``fn`` runs, vmapped, when any line is active),
+    where a batched ``cond`` would run both branches on every line.
 
     Args:
         active: bool [] whether this line has work for ``fn``.

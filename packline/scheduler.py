@@ -37,9 +37,14 @@ def cycle_ticks(rb: rbt.Robots, seed, params: EnvParams, tk: Ticks) -> jnp.ndarr
     return jnp.where(params.cycle_cv > 0, jittered, tk.cycle)
 
 
+def _eligible(pool: pr.ProductPool, tick, tk: Ticks) -> jnp.ndarray:
+    """Unassigned products past the planning point, bool [P]."""
+    return pool.active & (tick >= pool.det + tk.plan)
+
+
 def _select(pool: pr.ProductPool, tick, tk: Ticks):
     """The product to plan next: its slot (int32 []) and whether there is one."""
-    eligible = pool.active & (tick >= pool.det + tk.plan)
+    eligible = _eligible(pool, tick, tk)
     since = jnp.clip(tick - pool.last_try, 0, 4095)
     age = jnp.clip(tick - pool.det, 0, 4095)
     key = jnp.where(eligible, since * 4096 + age, -1)
@@ -108,7 +113,7 @@ def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tick
     def idle(pool, rb, boxes, *_):
         return pool, rb, boxes
 
-    eligible = jnp.any(pool.active & (tick >= pool.det + tk.plan))
+    eligible = jnp.any(_eligible(pool, tick, tk))
     return when_any(
         eligible,
         _plan,
@@ -140,7 +145,7 @@ def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tic
 
     booked = jnp.bool_(False)
     for _ in range(params.cfg.plan_attempts):
-        untried = jnp.any(pool.active & (tick >= pool.det + tk.plan) & (pool.last_try != tick))
+        untried = jnp.any(_eligible(pool, tick, tk) & (pool.last_try != tick))
         tail = jnp.sum(rb.q_tail)
         args = (pool, rb, boxes, table, offset, tick, seed, params, tk)
         pool, rb, boxes = when_any(untried | booked, attempt, idle, *args, max_batch=GATE_MAX_BATCH)
