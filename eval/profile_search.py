@@ -3,7 +3,7 @@
 The search is the cross-entropy method over the profile of commanded speeds, run
 with the jitted simulator on the very line that is judged (same warm-up, seed,
 delays): each generation replays a population of open-loop profiles in one
-vmapped call and keeps the best (elitism), so the result is never worse than the
+compiled call and keeps the best (elitism), so the result is never worse than the
 profiles it starts from. It starts from the profiles of given controllers
 (``rl``, ``counterff``, ``oracle:6:1`` by default), each made feasible.
 
@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from eval import replay
 from eval.compare import rank_key  # the order every comparison uses
-from packline import env
+from packline import env, episode
 from packline import trace_scenario as ts
 
 RATE_MARGIN = 0.999  # below a_max: float32 mapping of actions must not cross it
@@ -40,7 +40,7 @@ class SearchConfig:
 
     Attributes:
         generations: CEM generations after the seeds.
-        population: candidates per generation (one vmapped replay).
+        population: candidates per generation (one compiled replay).
         elites: candidates whose mean is the next generation's centre.
         sigma: initial std of the knot perturbations [m/s].
         decay: sigma's factor per generation.
@@ -79,7 +79,8 @@ def project(commands: np.ndarray, v0: float, params) -> np.ndarray:
 
 
 def make_scorer():
-    """Jitted ``score(params, n_steps, key, actions [P, n]) -> summaries [P]`` (vmapped)."""
+    """Jitted ``score(params, n_steps, key, actions [P, n]) -> summaries [P]``: the P
+    candidates one after another in one program (``packline.episode.over_lines``)."""
 
     def one(params, n_steps, key, actions):
         last = actions.shape[0] - 1
@@ -89,7 +90,10 @@ def make_scorer():
 
         return replay.final_summary(params, act, n_steps, key)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, None, 0)))
+    def score(params, n_steps, key, actions):
+        return episode.over_lines(lambda a: one(params, n_steps, key, a), True)(actions)
+
+    return jax.jit(score)
 
 
 def _noise(rng: np.random.Generator, count: int, n: int, cfg: SearchConfig, sigma: float):

@@ -3,8 +3,8 @@
 A replay runs a trace in full (``duration_s`` control steps) from a warm line with
 one controller (:class:`eval.controller_specs.ControllerSpec`) and gives the paper's
 Table I row and a per-second log. ``evaluate`` replays a set of traces with one
-compiled runner; ``make_sweeper``/``run_lines`` replay many lines vmapped (sweeps,
-the profile search). ``eval.run``, ``eval.sweeps``, ``eval.plots``,
+compiled runner; ``make_sweeper``/``run_lines`` replay many lines in one program,
+one line after another (sweeps). ``eval.run``, ``eval.sweeps``, ``eval.plots``,
 ``eval.profile_search``, ``eval.bench`` and the brax peer's validation call it.
 Library functions take typed arguments and raise ``ValueError`` (bad input) or
 ``RuntimeError`` (an internal inconsistency); only each command's ``main`` parses
@@ -47,9 +47,8 @@ class ReplayOptions:
         seed: PRNG seed (jitter, warm-up).
         warmup_s: steady warm-up before t = 0 [s] (whole control steps).
         repeats: timed runs per trace after the compiling one (0: run once, no time).
-        batch: every trace in one vmapped call (untimed: ``repeats`` must be 0). The
-            same metrics; on a CPU its heavier compilation outweighs the faster run
-            for a suite of seven (``docs/guide.md``), on an accelerator it wins.
+        batch: every trace in one compiled call, one line after another (untimed:
+            ``repeats`` must be 0). The same metrics and logs, bit for bit.
         gamma_s: control delay [s], or None for the controller's.
         delta_s: planned delay [s], or None for the controller's.
         obs_matching: False forces the plain observation; None keeps the controller's.
@@ -220,9 +219,10 @@ def make_runner(act_factory, log_len: int, takes_inputs: bool = False):
 
 
 def make_batch_runner(act_factory, log_len: int, takes_inputs: bool = False):
-    """:func:`make_runner` over a leading line axis of every argument (one program for
-    a whole suite: each line runs its own ``n_steps``, the batch as long as the longest)."""
-    return jax.jit(jax.vmap(_episode_fn(act_factory, log_len, takes_inputs)))
+    """:func:`make_runner` over a leading line axis of every argument: one program for a
+    whole suite, its lines one at a time (``packline.episode.over_lines``), so each
+    line runs :func:`make_runner`'s program and gives its bits, a policy's included."""
+    return jax.jit(episode.over_lines(_episode_fn(act_factory, log_len, takes_inputs), True))
 
 
 def run_trace(runner, params, trace, seed: int, repeats: int, inputs=None) -> RunResult:
@@ -287,12 +287,13 @@ def to_python(v):
 
 def make_sweeper(act_factory):
     """A jitted ``run(params, n_steps, keys)`` of :func:`final_summary` over a leading line
-    axis of all three."""
+    axis of all three, one line at a time (``packline.episode.over_lines``: each line
+    in the one-line program, the faster layout on a CPU, and a policy's bits alone)."""
 
     def one(params, n_steps, key):
         return final_summary(params, act_factory(params), n_steps, key)
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(episode.over_lines(one, True))
 
 
 def stack(items: list):
@@ -402,7 +403,7 @@ def evaluate(spec, traces: Sequence, opts: ReplayOptions = DEFAULT_OPTIONS) -> E
         lines.append((params, extra, extra.pop("inputs", None)))
         if not opts.batch:  # each trace alone (timed with repeats: one line's time)
             results.append(run_trace(runner, params, trace, opts.seed, opts.repeats, lines[-1][2]))
-    if opts.batch:  # the whole suite in one vmapped call
+    if opts.batch:  # the whole suite in one compiled call
         inputs = [i for _, _, i in lines] if takes else None
         results = run_batch(runner, [p for p, _, _ in lines], traces, opts.seed, inputs)
     rows = [

@@ -71,9 +71,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--batch",
         action="store_true",
-        help="replay every trace in one vmapped call (untimed, the same metrics; on a CPU "
-        "its heavier compilation costs more than it saves on seven traces, on an "
-        "accelerator it wins)",
+        help="replay every trace in one compiled call, one line after another (untimed, "
+        "the same metrics bit for bit)",
     )
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
     p.add_argument("--plot", metavar="DIR", help="write a speed/inflow PNG per scenario")

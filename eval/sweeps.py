@@ -1,4 +1,4 @@
-"""Sweep machine parameters: every grid point on every trace, vmapped in one compiled run.
+"""Sweep machine parameters: every grid point on every trace, in one compiled run.
 
 Usage:
     python -m eval.sweeps --controller CONTROLLER [CONTROLLER ...] [--set NAME=V1,V2,... ...]
@@ -14,7 +14,8 @@ Each ``--set`` names a scalar machine parameter (``delta_s``, ``gamma_s``,
 warm-up ``warmup_s`` (where the boxes stand when the trace starts, the box phase);
 the grid is the product of their values. Every (grid point, trace) pair is one
 line: the lines are stacked and run as one batch (or ``--chunk`` at a time) by
-one jitted, vmapped replay, so the whole sweep compiles once, the warm-up
+one jitted replay (the lines one after another, each in the one-line program),
+so the whole sweep compiles once, the warm-up
 included (an array parameter, ``EnvParams.warmup_steps``). A line's metrics equal those of
 ``python -m eval.run`` with the same options and seed. Without ``--trace`` the
 seven validation traces shipped with the package are run. ``--by-folder`` sums
@@ -134,8 +135,8 @@ def sweep(
 ) -> list[dict]:
     """Rows of (grid point, trace) metrics with the constraint checks.
 
-    Every line (grid point x trace, each warm-up included) runs in one compiled,
-    vmapped program.
+    Every line (grid point x trace, each warm-up included) runs in one compiled
+    program, one line after another.
 
     Args:
         spec: the controller.

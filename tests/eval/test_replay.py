@@ -1,4 +1,4 @@
-"""eval.replay: a suite in one vmapped batch gives each trace's one-by-one replay."""
+"""eval.replay: a suite in one compiled batch gives each trace's one-by-one replay."""
 
 import numpy as np
 import pytest
@@ -26,9 +26,12 @@ def _traces(tmp_path):
     return out
 
 
-def test_a_batched_suite_equals_each_trace_alone(tmp_path):
+@pytest.mark.parametrize("controller", ["feedforward", "rl"])
+def test_a_batched_suite_equals_each_trace_alone(tmp_path, controller):
+    # The policy too, bit for bit: its lines run one at a time, each in the one-line
+    # program (a vmapped batch rounds the network's products in another order).
     traces = _traces(tmp_path)
-    spec = ec.parse("feedforward")
+    spec = ec.parse(controller)
     batch = replay.evaluate(spec, traces, replay.ReplayOptions(batch=True))
     alone = replay.evaluate(spec, traces, replay.ReplayOptions(repeats=1))
     assert [r["replayed_s"] for r in batch.rows] == [30.0, 45.0]

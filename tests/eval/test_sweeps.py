@@ -46,10 +46,7 @@ def test_a_swept_line_equals_its_single_replay(tmp_path):
         for key, value in want.items():
             if key in ("ms_per_sim_s", "replayed_s"):
                 continue
-            if value is None:  # NaN, e.g. no box out yet
-                assert row[key] is None, (row["name"], key)
-            else:
-                assert row[key] == pytest.approx(value, rel=1e-6), (row["name"], key)
+            assert row[key] == value, (row["name"], key)  # None: NaN, e.g. no box out yet
     # The planned delay matters on the stop: without it the scheduler re-plans.
     stop = [r for r in rows if r["name"] == "stop"]
     assert stop[0]["places_invalidated"] > 0 and stop[1]["places_invalidated"] == 0
