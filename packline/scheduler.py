@@ -22,16 +22,18 @@ from packline import products as pr
 from packline import rng
 from packline import robots as rbt
 from packline.belts import travel_at
-from packline.config import N_ROBOTS, EnvParams
+from packline.config import EnvParams
 from packline.gates import GATE_MAX_BATCH, when_any
 from packline.timing import Ticks
 
 _STREAM_JITTER = 100
 
 
-def cycle_ticks(rb: rbt.Robots, seed, params: EnvParams, tk: Ticks) -> jnp.ndarray:
-    """Executed cycle length of each robot's next booking (int32 [4])."""
-    z = rng.normal(seed, _STREAM_JITTER + jnp.arange(N_ROBOTS), rb.cycles)
+def cycle_ticks(rb: rbt.Robots, r, seed, params: EnvParams, tk: Ticks) -> jnp.ndarray:
+    """Executed cycle length of robot ``r``'s (int32 []) next booking, int32 [].
+
+    Drawn for the booking robot alone: one Box-Muller draw an attempt, not four."""
+    z = rng.normal(seed, _STREAM_JITTER + r, rb.cycles[r])
     jittered = jnp.round(tk.cycle.astype(jnp.float32) * (1.0 + params.cycle_cv * z))
     jittered = jnp.maximum(jittered.astype(jnp.int32), tk.cycle_min)
     return jnp.where(params.cycle_cv > 0, jittered, tk.cycle)
@@ -91,7 +93,7 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
     found = jnp.any(valid)
     r = jnp.argmax(valid)
     start = pick[r] - tk.pick
-    end = start + cycle_ticks(rb, seed, params, tk)[r]
+    end = start + cycle_ticks(rb, r, seed, params, tk)
     box_sel = onehot[r] & found
     box = jnp.sum(jnp.where(box_sel, boxes.index, 0))
     rb = rbt.book(rb, r, found, pick[r], end, box, warm, det, lane, tick)
@@ -134,10 +136,13 @@ def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tick
 def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
     """:func:`plan`'s attempts, run whether or not a product is eligible.
 
-    An attempt is skipped when it would fail again: every eligible product was
-    already tried this tick and no attempt of this tick booked (so robots and boxes
-    are as they were at each of those tries, and the product it would take fails as
-    it did, changing nothing: its ``last_try`` is already this tick).
+    An attempt is skipped when it would change nothing:
+
+    * no product is eligible any more (the earlier attempts booked them all);
+    * or every eligible product was already tried this tick and no attempt of this
+      tick booked, so robots and boxes are as they were at each of those tries and
+      the product it would take fails as it did (its ``last_try`` is already this
+      tick).
     """
 
     def idle(pool, rb, boxes, *_):
@@ -145,9 +150,11 @@ def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tic
 
     booked = jnp.bool_(False)
     for _ in range(params.cfg.plan_attempts):
-        untried = jnp.any(_eligible(pool, tick, tk) & (pool.last_try != tick))
+        eligible = _eligible(pool, tick, tk)
+        untried = jnp.any(eligible & (pool.last_try != tick))
+        run = untried | (booked & jnp.any(eligible))
         tail = jnp.sum(rb.q_tail)
         args = (pool, rb, boxes, table, offset, tick, seed, params, tk)
-        pool, rb, boxes = when_any(untried | booked, attempt, idle, *args, max_batch=GATE_MAX_BATCH)
+        pool, rb, boxes = when_any(run, attempt, idle, *args, max_batch=GATE_MAX_BATCH)
         booked = booked | (jnp.sum(rb.q_tail) != tail)
     return pool, rb, boxes
