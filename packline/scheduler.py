@@ -30,9 +30,10 @@ _STREAM_JITTER = 100
 
 
 def cycle_ticks(rb: rbt.Robots, r, seed, params: EnvParams, tk: Ticks) -> jnp.ndarray:
-    """Executed cycle length of robot ``r``'s (int32 []) next booking, int32 [].
+    """Executed cycle length, int32 [], of the next booking of robot ``r`` (int32 []).
 
-    Drawn for the booking robot alone: one Box-Muller draw an attempt, not four."""
+    Only the booking robot's draw is made: one Box-Muller draw per attempt, not four.
+    """
     z = rng.normal(seed, _STREAM_JITTER + r, rb.cycles[r])
     jittered = jnp.round(tk.cycle.astype(jnp.float32) * (1.0 + params.cycle_cv * z))
     jittered = jnp.maximum(jittered.astype(jnp.int32), tk.cycle_min)
