@@ -106,6 +106,12 @@ def attempt(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: T
     return pool, rb, boxes
 
 
+def _unchanged(pool, rb, boxes, *_):
+    """What a skipped planning attempt (or tick of attempts) leaves: the same pool,
+    robots and boxes."""
+    return pool, rb, boxes
+
+
 def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Ticks):
     """All planning attempts of one tick (``cfg.plan_attempts``, sequential).
 
@@ -113,14 +119,11 @@ def plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tick
     every attempt then changes nothing (no booking, no reservation, no ``last_try``).
     """
 
-    def idle(pool, rb, boxes, *_):
-        return pool, rb, boxes
-
     eligible = jnp.any(_eligible(pool, tick, tk))
     return when_any(
         eligible,
         _plan,
-        idle,
+        _unchanged,
         pool,
         rb,
         boxes,
@@ -146,9 +149,6 @@ def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tic
       tick).
     """
 
-    def idle(pool, rb, boxes, *_):
-        return pool, rb, boxes
-
     booked = jnp.bool_(False)
     for _ in range(params.cfg.plan_attempts):
         eligible = _eligible(pool, tick, tk)
@@ -156,6 +156,6 @@ def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tic
         run = untried | (booked & jnp.any(eligible))
         tail = jnp.sum(rb.q_tail)
         args = (pool, rb, boxes, table, offset, tick, seed, params, tk)
-        pool, rb, boxes = when_any(run, attempt, idle, *args, max_batch=GATE_MAX_BATCH)
+        pool, rb, boxes = when_any(run, attempt, _unchanged, *args, max_batch=GATE_MAX_BATCH)
         booked = booked | (jnp.sum(rb.q_tail) != tail)
     return pool, rb, boxes
