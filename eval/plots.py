@@ -290,8 +290,9 @@ class Response:
         recorded: float [I, F] each feature's value in the newest recorded frame.
         chosen: float [I] the speed the policy commanded for the recorded observation.
         prior: float [I, F, V] the feed-forward of the counted inflow for the
-            newest-frame sweep (``packline.env.feed_forward_action``; the prior an
-            ``ff_prior`` policy acts around): flat but for the two inflow features.
+            newest-frame sweep (``packline.env.feed_forward_action`` over the
+            policy's ``prior_frames``; the prior an ``ff_prior`` policy acts
+            around): flat but for the two inflow features.
     """
 
     values: np.ndarray
@@ -368,7 +369,7 @@ def _sweep(policy, obs, values, params):
         return env.speed_of_action(action, params)
 
     one, every = swept(feature & newest), swept(feature)
-    prior = speed(env.feed_forward_action(one, params))
+    prior = speed(env.feed_forward_action(one, params, policy.prior_frames))
     out = jnp.stack([speed(policy.act(one, params)), speed(policy.act(every, params)), prior])
     return out, speed(policy.act(obs, params))
 

@@ -109,23 +109,34 @@ def clipped_action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
     return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
 
 
-def feed_forward_action(obs: jnp.ndarray, params: EnvParams) -> jnp.ndarray:
+def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) -> jnp.ndarray:
     """The action of the matched speed for the inflow the observation measured.
 
-    Reads the newest frame's two inflow features (products/min over the inflow
-    window, 10 s by default) back from [-1, 1]; a prior a policy may act around
-    (see ``PPOConfig.ff_prior``).
+    Reads the inflow features (products/min over the inflow window, 10 s by default)
+    back from [-1, 1], of the newest frame or averaged over the newest ``frames``
+    frames of the history; a prior a policy may act around (see
+    ``PPOConfig.ff_prior`` and ``PPOConfig.prior_frames``).
 
     Args:
         obs: float32 [..., D] flat observations, D >= ``obs_dim(params)`` (any
             extra trailing inputs are ignored).
         params: machine parameters.
+        frames: static, 1 <= frames <= history: how many of the newest frames the
+            inflow is averaged over (1: the newest frame alone).
 
     Returns:
         float32 [...] action in [-1, 1].
     """
-    newest = (params.cfg.history - 1) * N_FEATURES
-    rate = (obs[..., newest + 2 : newest + 4] + 1.0) * 0.5 * params.inflow_hi  # per min
+    history = params.cfg.history
+    if not 1 <= frames <= history:
+        raise ValueError(f"prior frames must be in [1, history={history}], got {frames}")
+    if frames == 1:
+        newest = (history - 1) * N_FEATURES
+        features = obs[..., newest + 2 : newest + 4]
+    else:
+        framed = obs[..., : history * N_FEATURES].reshape(obs.shape[:-1] + (history, N_FEATURES))
+        features = jnp.mean(framed[..., history - frames :, 2:4], axis=-2)
+    rate = (features + 1.0) * 0.5 * params.inflow_hi  # per min
     return clipped_action_of_speed(matched_speed(jnp.sum(rate, axis=-1) / 60.0, params), params)
 
 

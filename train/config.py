@@ -34,8 +34,9 @@ _FLAG_ALIASES = {
     "total_env_steps": "--total-steps",
 }
 
-# Options added after policies were shipped: left out of `to_dict` at their default,
-# so a retrained default policy's file stays byte for byte the shipped one.
+# Options added after policies were shipped, at the value a file written before them
+# meant (their first default): left out of `to_dict` at that value, so a file without
+# them reads back as what it was trained with (`from_dict`) even after a default moves.
 _LATE_DEFAULTS = {
     "actor_state": False,
     "stop_max_s": 8.0,
@@ -46,6 +47,7 @@ _LATE_DEFAULTS = {
     "train_traces": "",
     "trace_fraction": 0.0,
     "mu_accel": 0.0,
+    "prior_frames": 1,
 }
 # What a config written before an option existed meant by its absence: policies trained
 # before the infeed counter read the vision's detections. (The scenario options of
@@ -116,6 +118,8 @@ _HELP = {
     "--privileged-critic",
     "ff_prior": "the actor's mean is the env's feed_forward_action of the observation "
     "(packline: the matched speed of the measured inflow) plus the MLP's output",
+    "prior_frames": "with --ff-prior: the prior's inflow is averaged over this many newest "
+    "frames of the observation's history (1: the newest frame alone)",
     "init_log_std": "initial log std of the Gaussian policy",
     "reward_scale": "multiply rewards by this before learning",
     "normalize_obs": "running mean/var observation normalisation",
@@ -171,6 +175,9 @@ class PPOConfig:
             env's `feed_forward_action(raw obs, params)`, so the untrained actor
             (mean near 0) starts as that feed-forward; the env receives
             clip(prior + sample, -1, 1).
+        prior_frames: the prior's inflow is the mean of the newest ``prior_frames``
+            frames of the observation's history (1, the default: the newest frame
+            alone; a late option, left out of `to_dict` at 1).
         init_log_std: initial state-independent log std of the policy.
         reward_scale: reward multiplier applied before GAE.
         normalize_rewards: divide (scaled) rewards by the running std of the
@@ -229,6 +236,7 @@ class PPOConfig:
     privileged_critic: bool = True
     actor_state: bool = False
     ff_prior: bool = True
+    prior_frames: int = 1
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True
@@ -258,6 +266,11 @@ class PPOConfig:
             raise ValueError(
                 "--train-traces DIR and --trace-fraction F (0 < F <= 1) go together, got "
                 f"train_traces={self.train_traces!r}, trace_fraction={self.trace_fraction}"
+            )
+        if self.prior_frames < 1 or (self.ff_prior and self.prior_frames > self.history):
+            raise ValueError(
+                f"prior_frames must be in [1, history={self.history}], got "
+                f"{self.prior_frames} (--prior-frames: the frames the ff_prior averages)"
             )
         for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
             if getattr(self, name) < 1:
@@ -314,12 +327,14 @@ class PPOConfig:
     def from_dict(cls, d: dict[str, Any]) -> PPOConfig:
         """Inverse of `to_dict`; unknown keys raise ValueError.
 
-        A field missing from ``d`` takes its default, except an option that changed
-        meaning when it was added (``_LEGACY_VALUES``): a config written before the
-        infeed counter trained on the vision's detections.
+        A field missing from ``d`` takes its default, except an option added later
+        (``_LATE_DEFAULTS``, which `to_dict` leaves out at that value), which takes the
+        value a file written before it meant, and an option that changed meaning when
+        it was added (``_LEGACY_VALUES``): a config written before the infeed counter
+        trained on the vision's detections.
         """
         known = {f.name for f in dataclasses.fields(cls)}
-        d = {**_LEGACY_VALUES, **d}
+        d = {**_LATE_DEFAULTS, **_LEGACY_VALUES, **d}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown PPOConfig fields: {unknown}")

@@ -25,7 +25,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from packline.deploy.runtime import PolicyRuntime, PriorConstants, PriorF32
+from packline.deploy.runtime import N_FEATURES, PolicyRuntime, PriorConstants, PriorF32
 
 OPSET = 17  # onnxruntime 1.32 runs opsets 7-23
 IR_VERSION = 8
@@ -67,14 +67,19 @@ def _actor(g: _Graph, policy: PolicyRuntime, x: str) -> str:
     return x
 
 
-def _prior(g: _Graph, c: PriorF32, obs: str) -> str:
-    """``feed_forward_action`` in runtime.prior_action's order: [N, D] -> [N, 1]."""
+def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
+    """``feed_forward_action`` in runtime.prior_action's order: [N, D] -> [N, 1]
+    (the inflow features of the newest ``frames`` frames averaged)."""
     one, half = g.const("one", 1.0), g.const("half", 0.5)
     hi = g.const("prior_inflow_hi", c.inflow_hi)
     lanes = []
     for lane in (0, 1):
-        index = g.index(f"prior_lane{lane}_index", [c.newest + 2 + lane])
+        first = c.newest - (frames - 1) * N_FEATURES + 2 + lane
+        columns = [first + i * N_FEATURES for i in range(frames)]
+        index = g.index(f"prior_lane{lane}_index", columns)
         x = g.op("Gather", obs, index, out=f"inflow{lane}_feature", axis=1)
+        if frames > 1:
+            x = g.op("ReduceMean", x, out=f"inflow{lane}_mean", axes=[1], keepdims=1)
         x = g.op("Add", x, one, out=f"inflow{lane}_plus1")
         x = g.op("Mul", x, half, out=f"inflow{lane}_half")
         lanes.append(g.op("Mul", x, hi, out=f"inflow{lane}_per_min"))
@@ -95,7 +100,8 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
     g = _Graph()
     x = _actor(g, policy, "obs")
     if policy.ff_prior:
-        x = g.op("Add", x, _prior(g, policy.prior_f32(prior), "obs"), out="mean_with_prior")
+        c = policy.prior_f32(prior)
+        x = g.op("Add", x, _prior(g, c, "obs", policy.prior_frames), out="mean_with_prior")
     x = g.op("Clip", x, g.const("action_lo", -1.0), g.const("action_hi", 1.0), out="clipped")
     g.op("Reshape", x, g.index("flat", [-1]), out="action")
     graph = helper.make_graph(
@@ -116,6 +122,7 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
         "policy": os.path.basename(policy.path),
         "training": json.dumps(policy.training, sort_keys=True),
         "ff_prior": json.dumps(policy.ff_prior),
+        "prior_frames": json.dumps(policy.prior_frames),
         "prior": json.dumps(prior.to_dict() if policy.ff_prior else None, sort_keys=True),
     }
     helper.set_model_props(model, meta)

@@ -49,6 +49,8 @@ class Policy:
             observation plus the actor's mean (static; see `PPOConfig.ff_prior`).
         actor_state: the actor's input is the observation followed by the env's
             `actor_extra` (static; see `PPOConfig.actor_state`).
+        prior_frames: newest history frames the prior's inflow is averaged over
+            (static; see `PPOConfig.prior_frames`).
     """
 
     params: Any
@@ -61,6 +63,7 @@ class Policy:
     actor_dim: int = struct.field(pytree_node=False, default=0)
     ff_prior: bool = struct.field(pytree_node=False, default=False)
     actor_state: bool = struct.field(pytree_node=False, default=False)
+    prior_frames: int = struct.field(pytree_node=False, default=1)
 
     @property
     def env_overrides(self) -> dict[str, Any]:
@@ -109,7 +112,7 @@ class Policy:
         if self.ff_prior:
             from packline.env import feed_forward_action  # the one env with a prior
 
-            mean = mean + feed_forward_action(raw, env_params)
+            mean = mean + feed_forward_action(raw, env_params, self.prior_frames)
         return networks.deterministic_action(mean).astype(jnp.float32)
 
 
@@ -126,6 +129,7 @@ def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
         actor_dim=networks.actor_input_dim(params),
         ff_prior=bool(config.ff_prior),
         actor_state=bool(config.actor_state),
+        prior_frames=int(config.prior_frames),
     )
 
 

@@ -62,7 +62,7 @@ _CONFIG_FIELDS = frozenset(
     "privileged_critic actor_state ff_prior reward_scale normalize_rewards "
     "clip_per_network normalize_obs obs_clip normalize_advantages log_every "
     "checkpoint_every keep_checkpoints stop_max_s both_stop_prob surge_lo surge_hi "
-    "startup_prob train_traces trace_fraction mu_accel".split()
+    "startup_prob train_traces trace_fraction mu_accel prior_frames".split()
 )
 _CONFIG_DEFAULTS = {
     "gamma_s": 1.0,
@@ -73,6 +73,7 @@ _CONFIG_DEFAULTS = {
     "hidden_sizes": [64, 64],
     "actor_state": False,
     "ff_prior": True,
+    "prior_frames": 1,
     "normalize_obs": True,
     "obs_clip": 10.0,
 }
@@ -150,6 +151,7 @@ class PriorF32:
     """:class:`PriorConstants` as the float32 numbers the prior computes with."""
 
     newest: int  # index of the newest frame's first feature
+    history: int  # frames in the observation
     v_min: np.float32
     v_max: np.float32
     span: np.float32  # max(v_max - v_min, 1e-9)
@@ -163,7 +165,9 @@ class PriorF32:
         span = np.maximum(f(c.v_max) - f(c.v_min), f(1e-9))
         slots2 = f(2.0) * f(c.slots_per_layer)
         newest = (c.history - 1) * c.n_features
-        return cls(newest, f(c.v_min), f(c.v_max), span, f(c.inflow_hi), slots2, f(c.box_pitch))
+        return cls(
+            newest, c.history, f(c.v_min), f(c.v_max), span, f(c.inflow_hi), slots2, f(c.box_pitch)
+        )
 
 
 _ONE, _HALF, _TWO, _SIXTY = (np.float32(v) for v in (1.0, 0.5, 2.0, 60.0))
@@ -176,18 +180,28 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-def prior_action(obs: np.ndarray, c: PriorF32) -> np.ndarray:
+def prior_action(obs: np.ndarray, c: PriorF32, frames: int = 1) -> np.ndarray:
     """``packline.env.feed_forward_action`` in numpy float32, in its order of operations.
 
     Args:
         obs: float32 [..., D] raw observations.
         c: the machine's constants (:meth:`PriorF32.of`).
+        frames: the policy's ``prior_frames``: the inflow is averaged over this many
+            newest frames (1: the newest frame alone).
 
     Returns:
-        float32 [...] the action of the matched speed for the newest frame's inflow.
+        float32 [...] the action of the matched speed for the measured inflow.
     """
-    lane0 = (obs[..., c.newest + 2] + _ONE) * _HALF * c.inflow_hi  # products/min
-    lane1 = (obs[..., c.newest + 3] + _ONE) * _HALF * c.inflow_hi
+    if not 1 <= frames <= c.history:
+        raise ValueError(f"prior frames must be in [1, history={c.history}], got {frames}")
+    if frames == 1:
+        lane0, lane1 = obs[..., c.newest + 2], obs[..., c.newest + 3]
+    else:
+        framed = obs[..., : c.history * N_FEATURES].reshape(obs.shape[:-1] + (c.history, -1))
+        mean = framed[..., c.history - frames :, 2:4].mean(axis=-2, dtype=np.float32)
+        lane0, lane1 = mean[..., 0], mean[..., 1]
+    lane0 = (lane0 + _ONE) * _HALF * c.inflow_hi  # products/min
+    lane1 = (lane1 + _ONE) * _HALF * c.inflow_hi
     speed = _clip((lane0 + lane1) / _SIXTY / c.slots2 * c.box_pitch, c.v_min, c.v_max)
     return _TWO * (speed - c.v_min) / c.span - _ONE
 
@@ -244,7 +258,8 @@ def _read_config(config: dict[str, Any], path: str) -> dict[str, Any]:
     """The training config with ``PPOConfig``'s defaults and legacy meanings.
 
     Raises:
-        ValueError: an unknown option, or an ``actor_state`` policy.
+        ValueError: an unknown option, a ``prior_frames`` out of [1, history], or an
+            ``actor_state`` policy.
     """
     if not isinstance(config, dict):
         raise ValueError(f"policy file {path!r} is damaged (config is not a map)")
@@ -255,6 +270,12 @@ def _read_config(config: dict[str, Any], path: str) -> dict[str, Any]:
             f"{unknown} (a newer trainer); load it with train.policy.load_policy"
         )
     config = {**_CONFIG_DEFAULTS, **_LEGACY_VALUES, **config}
+    frames, history = config["prior_frames"], config["history"]
+    if isinstance(frames, bool) or not isinstance(frames, int) or not 1 <= frames <= history:
+        raise ValueError(
+            f"policy file {path!r} is damaged (prior_frames {frames!r} is not a whole "
+            f"number of frames in [1, history={history}])"
+        )
     if config["actor_state"]:
         raise ValueError(
             f"policy file {path!r} is an actor_state policy: its actor reads the "
@@ -305,6 +326,8 @@ class PolicyRuntime:
             obs_matching, history, inflow_window_s, inflow_source, control_s).
         ff_prior: the action is the feed-forward action plus the actor's mean; ``act``
             then needs the machine's :class:`PriorConstants`.
+        prior_frames: newest frames the prior's inflow is averaged over (1: the
+            newest frame alone).
         hidden_sizes: MLP widths.
         normalize_obs: whether observations are standardised.
         obs_clip: clip of the standardised observations.
@@ -320,6 +343,7 @@ class PolicyRuntime:
         self.training = {k: config[k] for k in _ENV_KEYS}
         self.training["control_s"] = TRAINED_CONTROL_S
         self.ff_prior = bool(config["ff_prior"])
+        self.prior_frames = int(config["prior_frames"])
         self.hidden_sizes = tuple(int(h) for h in config["hidden_sizes"])
         self.normalize_obs = bool(config["normalize_obs"])
         self.obs_clip = np.float32(config["obs_clip"])
@@ -427,7 +451,7 @@ class PolicyRuntime:
         c = self.prior_f32(prior) if self.ff_prior else None
         mean = self.mean(x)
         if c is not None:
-            mean = mean + prior_action(x, c)
+            mean = mean + prior_action(x, c, self.prior_frames)
         return _clip(mean, -_ONE, _ONE)
 
     def act_batch(self, obs: np.ndarray, prior: PriorConstants | None = None) -> np.ndarray:

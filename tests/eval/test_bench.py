@@ -16,6 +16,7 @@ from train.config import PPOConfig
 def test_trainer_benchmark_times_whole_updates():
     cfg = PPOConfig(
         history=3,
+        prior_frames=3,
         num_envs=2,
         rollout_len=2,
         num_minibatches=1,

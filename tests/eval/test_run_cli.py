@@ -185,7 +185,7 @@ def test_actor_state_policy_reads_the_hidden_line(tmp_path):
     from train.normalize import init_norm
     from train.policy import load_policy, save_policy
 
-    cfg = PPOConfig(actor_state=True, hidden_sizes=(8,), history=3)
+    cfg = PPOConfig(actor_state=True, hidden_sizes=(8,), history=3, prior_frames=3)
     p = env.make_params(EnvConfig(history=3, warmup_s=10.0), **cfg.env_kwargs)
     actor_dim, input_dim = ppo.input_dims(env, p, cfg)
     assert actor_dim == env.obs_dim(p) + env.actor_extra_dim(p) < input_dim

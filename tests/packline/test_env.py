@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from packline import env
-from packline.config import EnvConfig
+from packline.config import N_FEATURES, EnvConfig
 
 CFG = EnvConfig(warmup_s=10.0, history=5)
 
@@ -171,3 +171,22 @@ def test_feed_forward_action_reads_the_measured_inflow(source):
     assert ff(obs[None].repeat(3, 0), params).shape == (3,)
     other = controllers.feed_forward_speed(state, params, counter=not counter)
     assert float(other) != float(speed)  # the two counts differ: the test can tell them apart
+
+
+def test_feed_forward_prior_averages_the_newest_frames():
+    # prior_frames F: the matched speed of the inflow features' mean over the newest F
+    # frames, built here from a hand-made history of known rates.
+    params = env.make_params(EnvConfig(history=4))
+    rates = np.array([[100.0, 120.0], [110.0, 130.0], [90.0, 125.0], [130.0, 60.0]])
+    frames = np.zeros((4, N_FEATURES), np.float32)
+    frames[:, 2:4] = 2.0 * rates / float(params.inflow_hi) - 1.0
+    obs = jnp.asarray(frames.reshape(-1))
+    ff = jax.jit(env.feed_forward_action, static_argnums=2)
+    for n in (1, 2, 4):
+        speed = env.matched_speed(jnp.float32(rates[-n:].sum(axis=1).mean() / 60.0), params)
+        want = env.action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
+        np.testing.assert_allclose(ff(obs, params, n), want, atol=1e-5)
+    assert float(ff(obs, params, 2)) != float(ff(obs, params, 1))
+    np.testing.assert_array_equal(ff(obs, params, 1), jax.jit(env.feed_forward_action)(obs, params))
+    with pytest.raises(ValueError, match="prior frames"):
+        env.feed_forward_action(obs, params, 5)

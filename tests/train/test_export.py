@@ -14,7 +14,7 @@ from onnx import numpy_helper
 
 from eval.deploy_bench import action_times_us
 from packline.deploy.runtime import PolicyRuntime
-from tests.packline.deploy.test_runtime import POLICIES, validation_rollout
+from tests.packline.deploy.test_runtime import POLICIES, prior_frames_file, validation_rollout
 from train.export import default_prior, export_onnx, main
 
 
@@ -36,6 +36,18 @@ def test_onnx_matches_policy_act_on_a_validation_trace(tmp_path, name):
     assert np.max(np.abs(batch - roll.actions)) <= 1e-5
     single = np.array([session.run(None, {"obs": o[None]})[0][0] for o in roll.obs[:50]])
     assert np.max(np.abs(single - roll.actions[:50])) <= 1e-5
+
+
+def test_onnx_of_an_averaged_prior_matches_the_runtime(tmp_path):
+    """prior_frames 10: the graph averages the newest ten frames' inflow, as the runtime."""
+    roll = validation_rollout(str(POLICIES["default"]))
+    path = prior_frames_file(tmp_path, 10)
+    runtime = PolicyRuntime.load(path)
+    session = _session(export_onnx(path, tmp_path / "frames10.onnx", roll.prior))
+    batch = session.run(None, {"obs": roll.obs})[0]
+    want = runtime.act_batch(roll.obs, roll.prior)
+    assert np.max(np.abs(batch - want)) <= 1e-5
+    assert np.max(np.abs(batch - roll.actions)) > 1e-3  # not the newest frame's prior
 
 
 def test_the_prior_constants_are_initialisers(tmp_path):

@@ -242,7 +242,9 @@ def test_privileged_critic_needs_critic_extra():
 
 def test_ff_prior_needs_feed_forward_action():
     with pytest.raises(ValueError, match="feed_forward_action"):
-        ppo.train(TINY.replace(ff_prior=True), env=toy_env, save=False, progress=False)
+        ppo.train(
+            TINY.replace(ff_prior=True, prior_frames=1), env=toy_env, save=False, progress=False
+        )
 
 
 def test_rollout_centres_actions_on_the_prior_only_with_ff_prior():
@@ -251,9 +253,14 @@ def test_rollout_centres_actions_on_the_prior_only_with_ff_prior():
     prior_env = types.SimpleNamespace(feed_forward_action=lambda obs, p: obs[..., 0] * 0.5)
     obs = jnp.array([[0.4, 9.0], [-1.0, 9.0]])
     off = rollout.prior_action(obs, prior_env, None, TINY)
-    on = rollout.prior_action(obs, prior_env, None, TINY.replace(ff_prior=True))
+    on = rollout.prior_action(obs, prior_env, None, TINY.replace(ff_prior=True, prior_frames=1))
     np.testing.assert_array_equal(off, [0.0, 0.0])
     np.testing.assert_allclose(on, [0.2, -0.5])
+    framed_env = types.SimpleNamespace(feed_forward_action=lambda o, p, n=1: o[..., 0] * n)
+    three = rollout.prior_action(obs, framed_env, None, TINY.replace(ff_prior=True, prior_frames=3))
+    np.testing.assert_allclose(three, [1.2, -3.0])  # prior_frames reaches the env's prior
+    with pytest.raises(ValueError, match="prior_frames must be in"):
+        TINY.replace(ff_prior=True, prior_frames=5)  # more than the history of 4
 
 
 def _critic_setup(n_obs=5):
@@ -341,7 +348,9 @@ def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
     penv = pytest.importorskip("packline.env")
     from packline.config import EnvConfig
 
-    cfg = PPOConfig(ff_prior=True, privileged_critic=False, hidden_sizes=(8,), history=3)
+    cfg = PPOConfig(
+        ff_prior=True, privileged_critic=False, hidden_sizes=(8,), history=3, prior_frames=3
+    )
     p = penv.make_params(EnvConfig(history=3), **cfg.env_kwargs)
     d = penv.obs_dim(p)
     params = ppo.networks.init_params(ppo.make_network(cfg, d), jax.random.PRNGKey(0), d)
@@ -351,7 +360,7 @@ def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
     assert pol.ff_prior
     obs = jax.random.uniform(jax.random.PRNGKey(2), (5, d), minval=-1.0, maxval=1.0)
     mean = ppo.make_network(cfg, d).apply(params, normalize(norm, obs, cfg.obs_clip))[0][:, 0]
-    want = np.clip(np.asarray(mean + penv.feed_forward_action(obs, p)), -1.0, 1.0)
+    want = np.clip(np.asarray(mean + penv.feed_forward_action(obs, p, 3)), -1.0, 1.0)
     np.testing.assert_allclose(pol.act(obs, p), want, rtol=1e-5, atol=1e-6)
     assert np.abs(np.asarray(mean)).max() > 0  # the prior is added to a real output
     with pytest.raises(ValueError, match="env params"):

@@ -138,6 +138,37 @@ def test_actions_match_policy_act_on_a_whole_validation_trace(name):
     assert np.max(np.abs(batch - roll.actions)) <= 1e-6
 
 
+def prior_frames_file(tmp_path: Path, frames: int) -> Path:
+    """The shipped default policy's weights, recorded as acting around a prior of
+    ``frames`` averaged frames (``PPOConfig.prior_frames``)."""
+    payload = _payload(POLICIES["default"])
+    meta = json.loads(payload["meta"])
+    meta["config"]["prior_frames"] = frames
+    payload["meta"] = json.dumps(meta)
+    return _write(tmp_path, payload, f"frames{frames}.msgpack")
+
+
+def test_an_averaged_prior_acts_as_policy_act(tmp_path):
+    """prior_frames 10: the runtime's action is ``Policy.act``'s (within 1e-6), and not
+    the newest-frame prior's."""
+    from train.policy import load_policy
+
+    roll = validation_rollout(str(POLICIES["default"]))
+    path = prior_frames_file(tmp_path, 10)
+    policy, runtime = load_policy(str(path)), PolicyRuntime.load(path)
+    assert policy.prior_frames == runtime.prior_frames == 10
+    want = np.asarray(jax.jit(jax.vmap(lambda o: policy.act(o, roll.params)))(roll.obs))
+    batch = runtime.act_batch(roll.obs, roll.prior)
+    assert np.max(np.abs(batch - want)) <= 1e-6
+    assert runtime.act(roll.obs[7], roll.prior) == pytest.approx(float(want[7]), abs=1e-6)
+    assert np.max(np.abs(want - roll.actions)) > 1e-3  # another prior: the test can tell
+    meta = json.loads(_payload(path)["meta"])
+    meta["config"]["prior_frames"] = 31
+    payload = {**_payload(path), "meta": json.dumps(meta)}
+    msg = _refusal(_write(tmp_path, payload, "frames31.msgpack"))
+    assert "prior_frames 31 is not a whole number of frames in [1, history=30]" in msg
+
+
 @pytest.mark.parametrize("name", sorted(POLICIES))
 def test_metadata_matches_load_policy(name):
     """obs_dim, ff_prior and the training env options are the ones ``load_policy`` reads."""
