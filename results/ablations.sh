@@ -8,11 +8,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=results
+# The first four were made with the default of 2026-12-16 (no stops in training, the
+# newest frame's prior, mu_partial 5, zeta 5), pinned here; no_privileged_critic (issue 27
+# item 7) with today's default (results/stops_study.md, recipe G).
+OLD="--stop-prob 0 --stop-max-s 8 --both-stop-prob 0 --surge-lo 0 --surge-hi 0 \
+--startup-prob 0 --mu-partial 5 --zeta 5 --prior-frames 1"
 declare -A FLAGS=(
-    [delta0]="--delta 0"
-    [no_obs_matching]="--no-obs-matching"
-    [history1]="--history 1"
-    [vision]="--inflow-source vision"
+    [delta0]="$OLD --delta 0"
+    [no_obs_matching]="$OLD --no-obs-matching"
+    [history1]="$OLD --history 1"
+    [vision]="$OLD --inflow-source vision"
     [no_privileged_critic]="--no-privileged-critic"
 )
 NAMES=("$@")

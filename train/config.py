@@ -198,19 +198,22 @@ class PPOConfig:
     inflow_source: str = "counter"
     episode_s: float = 1800.0
     event_prob: float = 0.5
-    stop_prob: float = 0.0
-    stop_max_s: float = 8.0
-    both_stop_prob: float = 0.0
-    surge_lo: float = 0.0
-    surge_hi: float = 0.0
-    startup_prob: float = 0.0
+    # The scenario mix and the reward of the default policy (2026-12-22,
+    # results/stops_study.md, recipe G): stops and start-ups in training, a partly
+    # filled box weighing 15 lost products and a speed change twice the paper's.
+    stop_prob: float = 0.25
+    stop_max_s: float = 20.0
+    both_stop_prob: float = 0.25
+    surge_lo: float = 1.2
+    surge_hi: float = 1.5
+    startup_prob: float = 0.1
     train_traces: str = ""
     trace_fraction: float = 0.0
     dt: float = 0.05
     mu_prod: float = 1.0
     mu_box: float = 5.0
-    mu_partial: float = 5.0
-    zeta: float = 5.0
+    mu_partial: float = 15.0
+    zeta: float = 10.0
     mu_accel: float = 0.0
     # Run.
     seed: int = 0
@@ -236,7 +239,7 @@ class PPOConfig:
     privileged_critic: bool = True
     actor_state: bool = False
     ff_prior: bool = True
-    prior_frames: int = 1
+    prior_frames: int = 5
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True

@@ -52,8 +52,9 @@ FEATURE_NAMES = (
 )
 # The trainer never sets EnvConfig.control_s: every policy acts once per 1.0 s.
 TRAINED_CONTROL_S = 1.0
-# PPOConfig's fields (train/config.py) and the defaults of those read here; a config
-# with another field is refused (its meaning is unknown to this runtime).
+# PPOConfig's fields (train/config.py) and, for those read here, what a file without the
+# field means (PPOConfig.from_dict: the default, or a late option's first value); a
+# config with another field is refused (its meaning is unknown to this runtime).
 _CONFIG_FIELDS = frozenset(
     "gamma_s delta_s obs_matching history inflow_window_s inflow_source episode_s dt "
     "event_prob stop_prob mu_prod mu_box mu_partial zeta seed num_envs rollout_len "

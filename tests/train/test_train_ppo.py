@@ -539,3 +539,23 @@ def test_the_hinge_is_a_late_option_of_the_trainer():
     from packline import env as penv
 
     assert float(penv.make_params(**cfg.env_kwargs).mu_accel) == 50.0
+
+
+def test_a_file_without_the_late_options_reads_back_as_it_was_trained():
+    # The default mix moved (stops, start-ups, the averaged prior); the shipped vision
+    # policy, written before those options existed, still reads back as trained.
+    from pathlib import Path
+
+    import packline
+
+    path = Path(packline.__file__).parent / "data" / "policies" / "ppo_vision.msgpack"
+    old = load_policy(str(path)).config
+    late = ("stop_max_s", "both_stop_prob", "surge_lo", "surge_hi", "startup_prob")
+    assert [getattr(old, k) for k in late] == [8.0, 0.0, 0.0, 0.0, 0.0]
+    assert (old.prior_frames, old.stop_prob) == (1, 0.0)
+    new = PPOConfig()
+    assert (new.prior_frames, new.startup_prob, new.stop_max_s) == (5, 0.1, 20.0)
+    assert PPOConfig.from_dict(new.to_dict()) == new
+    legacy = new.replace(stop_max_s=8.0, startup_prob=0.0, prior_frames=1)
+    assert not {"stop_max_s", "startup_prob", "prior_frames"} & set(legacy.to_dict())
+    assert PPOConfig.from_dict(legacy.to_dict()) == legacy  # absent: the legacy value

@@ -54,6 +54,11 @@ def make_params(
     dt=0.05,
     inflow_source="counter",
     stop_prob=0.0,
+    stop_max_s=8.0,
+    both_stop_prob=0.0,
+    surge_lo=0.0,
+    surge_hi=0.0,
+    startup_prob=0.0,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
@@ -62,7 +67,7 @@ def make_params(
     tracking reward.
     """
     del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob, dt, inflow_source
-    del stop_prob
+    del stop_prob, stop_max_s, both_stop_prob, surge_lo, surge_hi, startup_prob
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),

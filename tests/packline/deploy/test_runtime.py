@@ -189,8 +189,9 @@ def test_constants_agree_with_the_trainer():
     assert (rt.FORMAT, rt.FORMAT_VERSION) == (tp.FORMAT, tp.FORMAT_VERSION)
     fields = {f.name: f.default for f in dataclasses.fields(tc.PPOConfig)}
     assert rt._CONFIG_FIELDS == set(fields), "PPOConfig changed: teach packline.deploy.runtime"
+    absent = {**fields, **tc._LATE_DEFAULTS}  # what PPOConfig.from_dict reads for a missing key
     for key, value in rt._CONFIG_DEFAULTS.items():
-        assert list(value) == list(fields[key]) if key == "hidden_sizes" else value == fields[key]
+        assert list(value) == list(absent[key]) if key == "hidden_sizes" else value == absent[key]
     assert rt._LEGACY_VALUES == tc._LEGACY_VALUES
     assert set(rt._ENV_KEYS) == set(tc.ENV_OVERRIDE_KEYS)
     assert rt.N_FEATURES == N_FEATURES and len(rt.FEATURE_NAMES) == N_FEATURES
