@@ -149,8 +149,12 @@ def test_one_at_a_time_gives_the_bits_of_the_vmapped_lines():
     vmapped = bench._roll(params, 3)(state, actions)
     mesh = Mesh(jax.devices()[:1], ("lines",))
     each = bench._roll(params, 3, mesh)(state, actions)
-    for a, b in zip(jax.tree_util.tree_leaves(vmapped), jax.tree_util.tree_leaves(each)):
+    # The lines' states bit for bit; the checksum (a float32 sum over each observation)
+    # to its rounding: XLA may order that reduction otherwise under vmap, and did on one
+    # 2-core machine (152.95247 against 152.95241) while every state leaf was the same.
+    for a, b in zip(jax.tree_util.tree_leaves(vmapped[0]), jax.tree_util.tree_leaves(each[0])):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    np.testing.assert_allclose(np.asarray(vmapped[1]), np.asarray(each[1]), rtol=2e-6)
 
 
 def test_one_line_runs_on_one_device():

@@ -141,7 +141,12 @@ def test_feature_response_sets_one_feature():
     assert np.allclose(resp.every[:, 2, 20], resp.chosen, atol=1e-6)
     # the newest inflow feeds the feed-forward prior: more inflow, a faster belt
     assert np.all(resp.newest[:, 2, -1] > resp.newest[:, 2, 0] + 0.01)
-    # the feed-forward reads the newest inflow alone, rising with it
-    assert np.all(np.diff(resp.prior[:, 2], axis=-1) >= 0) and np.ptp(resp.prior[:, 2]) > 0.05
+    # the feed-forward reads the inflow (the newest frame's 1/prior_frames of it), rising
+    # with the newest frame's
+    frames = policy.prior_frames
+    assert np.all(np.diff(resp.prior[:, 2], axis=-1) >= 0)
+    assert np.ptp(resp.prior[:, 2]) * frames > 0.05
+    if frames > 1:  # one frame of five moves a fifth (0.03 m/s here, 0.16 for the newest alone)
+        assert np.ptp(resp.prior[:, 2]) < 0.05
     assert np.all(np.ptp(resp.prior[:, [0, 1, 4, 5, 6, 7, 8, 9]], axis=-1) == 0)
     assert np.allclose(resp.recorded[:, 2], 0.0) and np.allclose(resp.recorded[:, 5], obs[:, 295])
