@@ -130,12 +130,8 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) ->
     history = params.cfg.history
     if not 1 <= frames <= history:
         raise ValueError(f"prior frames must be in [1, history={history}], got {frames}")
-    if frames == 1:
-        newest = (history - 1) * N_FEATURES
-        features = obs[..., newest + 2 : newest + 4]
-    else:
-        framed = obs[..., : history * N_FEATURES].reshape(obs.shape[:-1] + (history, N_FEATURES))
-        features = jnp.mean(framed[..., history - frames :, 2:4], axis=-2)
+    framed = obs[..., : history * N_FEATURES].reshape(obs.shape[:-1] + (history, N_FEATURES))
+    features = jnp.mean(framed[..., history - frames :, 2:4], axis=-2)  # one frame: itself
     rate = (features + 1.0) * 0.5 * params.inflow_hi  # per min
     return clipped_action_of_speed(matched_speed(jnp.sum(rate, axis=-1) / 60.0, params), params)
 

@@ -240,8 +240,6 @@ def prior_action(raw_obs: jnp.ndarray, env, env_params, config) -> jnp.ndarray:
     `config.ff_prior`, else the env's `feed_forward_action` of the raw input)."""
     if not config.ff_prior:
         return jnp.zeros(raw_obs.shape[:-1], jnp.float32)
-    if config.prior_frames == 1:  # the call of every env with a prior
-        return env.feed_forward_action(raw_obs, env_params).astype(jnp.float32)
     return env.feed_forward_action(raw_obs, env_params, config.prior_frames).astype(jnp.float32)
 
 

@@ -195,14 +195,10 @@ def prior_action(obs: np.ndarray, c: PriorF32, frames: int = 1) -> np.ndarray:
     """
     if not 1 <= frames <= c.history:
         raise ValueError(f"prior frames must be in [1, history={c.history}], got {frames}")
-    if frames == 1:
-        lane0, lane1 = obs[..., c.newest + 2], obs[..., c.newest + 3]
-    else:
-        framed = obs[..., : c.history * N_FEATURES].reshape(obs.shape[:-1] + (c.history, -1))
-        mean = framed[..., c.history - frames :, 2:4].mean(axis=-2, dtype=np.float32)
-        lane0, lane1 = mean[..., 0], mean[..., 1]
-    lane0 = (lane0 + _ONE) * _HALF * c.inflow_hi  # products/min
-    lane1 = (lane1 + _ONE) * _HALF * c.inflow_hi
+    framed = obs[..., : c.history * N_FEATURES].reshape(obs.shape[:-1] + (c.history, -1))
+    mean = framed[..., c.history - frames :, 2:4].mean(axis=-2, dtype=np.float32)
+    lane0 = (mean[..., 0] + _ONE) * _HALF * c.inflow_hi  # products/min
+    lane1 = (mean[..., 1] + _ONE) * _HALF * c.inflow_hi
     speed = _clip((lane0 + lane1) / _SIXTY / c.slots2 * c.box_pitch, c.v_min, c.v_max)
     return _TWO * (speed - c.v_min) / c.span - _ONE
 

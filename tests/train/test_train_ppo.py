@@ -250,7 +250,7 @@ def test_ff_prior_needs_feed_forward_action():
 def test_rollout_centres_actions_on_the_prior_only_with_ff_prior():
     from train import rollout
 
-    prior_env = types.SimpleNamespace(feed_forward_action=lambda obs, p: obs[..., 0] * 0.5)
+    prior_env = types.SimpleNamespace(feed_forward_action=lambda obs, p, n: obs[..., 0] * 0.5)
     obs = jnp.array([[0.4, 9.0], [-1.0, 9.0]])
     off = rollout.prior_action(obs, prior_env, None, TINY)
     on = rollout.prior_action(obs, prior_env, None, TINY.replace(ff_prior=True, prior_frames=1))
