@@ -183,15 +183,23 @@ class CommandGate:
     async def wait(self, timeout: float | None) -> Answer | None:
         """The valid answer to the open step, or None at the deadline or on an invalid one.
 
+        The deadline closes the gate itself: a timer callback, in one event-loop turn,
+        stops taking answers and settles the wait with None. So an answer is either
+        taken before that turn (and is the one returned, hence executed) or rejected
+        as late after it; none is taken and then dropped while the waiter resumes.
+
         Args:
             timeout: seconds to wait; None waits forever.
         """
         done = self._done
         if done is None:
             return None
+        expire = None
+        if timeout is not None:
+            expire = asyncio.get_running_loop().call_later(max(timeout, 0.0), self.close)
         try:
-            return await asyncio.wait_for(asyncio.shield(done), timeout)
-        except asyncio.TimeoutError:
-            return None
+            return await asyncio.shield(done)  # a cancelled plant leaves the future alone
         finally:
+            if expire is not None:
+                expire.cancel()
             self.is_open = False

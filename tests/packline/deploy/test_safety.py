@@ -2,6 +2,7 @@
 
 import asyncio
 import math
+import time
 
 import pytest
 
@@ -75,5 +76,38 @@ def test_an_invalid_answer_ends_the_wait_without_one_and_a_deadline_too():
         assert gate.offer(3, 0.1, shadow=True) is None
         assert (await wait).shadow
         assert gate.rejected_total == 3
+
+    asyncio.run(scenario())
+
+
+def test_an_answer_in_the_deadline_turn_is_either_executed_or_rejected_never_dropped():
+    """The deadline's timer and a command due in the same event-loop turn (issue 37 item 1).
+
+    The loop is blocked past both, so the deadline fires first and the command runs
+    in the same turn, before the waiter resumes: it must be rejected as late (the
+    wait closed), or else be the answer the wait returns.
+    """
+
+    async def scenario():
+        loop = asyncio.get_running_loop()
+        gate = CommandGate(LIMITS)
+        outcomes = []
+        for k in range(20):
+            gate.open(k)
+            wait = asyncio.ensure_future(gate.wait(0.001))
+            await asyncio.sleep(0)  # the waiter arms its deadline
+            offered = []
+            loop.call_later(0.001 + k * 1e-5, lambda k=k, o=offered: o.append(gate.offer(k, 0.1)))
+            time.sleep(0.005)  # both are due when the loop runs again
+            answer = await wait
+            await asyncio.sleep(0.002)
+            (reason,) = offered
+            outcomes.append((reason, answer))
+        for reason, answer in outcomes:
+            if reason is None:  # answered Good: it must be the one executed
+                assert answer is not None and answer.speed == 0.1
+            else:
+                assert reason is Reason.LATE and answer is None
+        assert gate.rejected_total == sum(r is not None for r, _ in outcomes)
 
     asyncio.run(scenario())
