@@ -234,8 +234,11 @@ def read_payload(path: str) -> dict[str, Any]:
     Raises:
         ValueError: unreadable, another format, or another version.
     """
-    with open(path, "rb") as f:
-        data = f.read()
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ValueError(f"policy file {path!r}: {e.strerror}") from None
     try:
         payload = _unchunk(msgpack.unpackb(data, ext_hook=_ext_hook, raw=False))
     except Exception as e:  # msgpack raises several types on garbage
@@ -313,6 +316,16 @@ def _check_array(x, shape: tuple, what: str) -> np.ndarray:
     return np.array(x, np.float32)
 
 
+def _check_finite(path: str, arrays: dict[str, np.ndarray]) -> None:
+    """Refuses a policy with an infinite or NaN parameter (naming the arrays)."""
+    bad = [k for k, v in arrays.items() if not np.isfinite(v).all()]
+    if bad:
+        raise ValueError(
+            f"policy file {path!r} is damaged: non-finite values (inf or NaN) in {bad}; "
+            "refusing to command a machine with it"
+        )
+
+
 class PolicyRuntime:
     """A loaded policy: the deterministic action of a raw observation, in numpy.
 
@@ -356,9 +369,11 @@ class PolicyRuntime:
         """Reads a policy file written by ``train.policy.save_policy``.
 
         Raises:
-            ValueError: unreadable file, other format or version, an ``actor_state``
-                policy, an option this runtime does not know, or arrays whose shapes
-                do not match the network the metadata describes (as ``load_policy``).
+            ValueError: unreadable or missing file, other format or version, an
+                ``actor_state`` policy, an option this runtime does not know, arrays
+                whose shapes do not match the network the metadata describes (as
+                ``load_policy``), or parameters that are not finite or whose float32
+                arithmetic overflows on observations in [-1, 1].
         """
         path = os.fspath(path)
         payload = read_payload(path)
@@ -389,7 +404,45 @@ class PolicyRuntime:
         ]
         norm_shapes = {"count": (), "mean": (obs_dim,), "m2": (obs_dim,)}
         norm = {k: _check_array(norm[k], s, f"{what} norm/{k}") for k, s in norm_shapes.items()}
-        return cls(path, config, layers, norm)
+        _check_finite(path, {**arrays, **{f"norm/{k}": v for k, v in norm.items()}})
+        runtime = cls(path, config, layers, norm)
+        runtime._check_bounded()
+        return runtime
+
+    def _check_bounded(self) -> None:
+        """Refuses parameters whose float32 arithmetic overflows on some observation.
+
+        Observation features lie in [-1, 1]; the standardised input is bounded by
+        ``(1 + |mean|) / std`` (and the clip), each layer's output by
+        ``sum |kernel| * bound + |bias|``, and tanh by 1. Each bound is computed in
+        float32 with overflow, invalid and division errors raised: a policy whose
+        bound is not finite (or whose standard deviation is 0) is refused, so
+        ``act`` never computes an infinity or NaN from finite parameters.
+
+        Raises:
+            ValueError: naming the quantity that overflows.
+        """
+        where, what = f"policy file {self.path!r}", "the normaliser"
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            try:
+                if not (np.isfinite(self.norm_std).all() and (self.norm_std > 0).all()):
+                    raise FloatingPointError("a standard deviation of 0")
+                bound = np.ones(self.obs_dim, np.float32)
+                if self.normalize_obs:
+                    bound = (bound + np.abs(self.norm_mean)) / self.norm_std
+                    bound = np.minimum(bound, self.obs_clip)
+                for i, (kernel, bias) in enumerate(self.layers):
+                    what = f"actor layer Dense_{i}"
+                    out = np.abs(bound) @ np.abs(kernel) + np.abs(bias)
+                    if not np.isfinite(out).all():
+                        raise FloatingPointError("overflow")
+                    bound = np.minimum(out, _ONE) if i < len(self.layers) - 1 else out
+            except FloatingPointError as e:
+                raise ValueError(
+                    f"{where} is damaged: its parameters overflow float32 arithmetic in {what} "
+                    f"({e}); "
+                    "refusing to command a machine with it"
+                ) from None
 
     def prior_f32(self, prior: PriorConstants | None) -> PriorF32:
         """The float32 prior constants, checked against the observation (cached)."""

@@ -81,3 +81,10 @@ def test_a_damaged_policy_is_refused(tmp_path):
     argv = local.controller_argv(bad, "opc.tcp://127.0.0.1:9", None)
     out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "bad.msgpack" in out.stderr
+
+
+def test_a_missing_policy_file_ends_the_controller_with_a_message(tmp_path):
+    argv = local.controller_argv(tmp_path / "missing.msgpack", "opc.tcp://127.0.0.1:9", None)
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.startswith("error: policy file") and "No such file" in out.stderr

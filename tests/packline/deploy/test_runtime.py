@@ -337,3 +337,39 @@ def test_check_spec_names_each_mismatch():
         policy.check_spec(spec)
     assert "feature_names: plant ['product2_present'" in str(info.value)
     assert "control_s: missing from the plant's spec (policy: 1.0)" in str(info.value)
+
+
+def _writable(path: Path) -> dict:
+    """A policy file's payload with arrays that may be changed in place."""
+    return jax.tree.map(lambda x: np.array(x) if isinstance(x, np.ndarray) else x, _payload(path))
+
+
+def test_refuses_non_finite_and_overflowing_parameters(tmp_path):
+    """Issue 37 item 4: inf, NaN, or values whose float32 arithmetic overflows."""
+    import warnings
+
+    payload = _writable(POLICIES["default"])
+    payload["norm"]["mean"][:4] = [np.inf, 1e30, 1e30, -np.inf]
+    msg = _refusal(_write(tmp_path, payload, "inf.msgpack"))
+    assert "non-finite values (inf or NaN) in ['norm/mean']" in msg and "inf.msgpack" in msg
+    payload = _writable(POLICIES["default"])
+    payload["params"]["params"]["actor"]["Dense_0"]["bias"][3] = np.nan
+    assert "params/actor/Dense_0/bias" in _refusal(_write(tmp_path, payload, "nan.msgpack"))
+    payload = _writable(POLICIES["default"])
+    payload["norm"]["mean"][:3] = 1e36  # finite, but (x - mean) / std overflows float32
+    payload["norm"]["m2"][:3] = 0.0
+    msg = _refusal(_write(tmp_path, payload, "mean.msgpack"))
+    assert "overflow float32 arithmetic in the normaliser" in msg
+    payload = _writable(POLICIES["default"])
+    payload["params"]["params"]["actor"]["Dense_0"]["kernel"][:, :2] = 3e37
+    msg = _refusal(_write(tmp_path, payload, "kernel.msgpack"))
+    assert "overflow float32 arithmetic in actor layer Dense_0" in msg
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the shipped policies load without a warning
+        for path in sorted((DATA / "policies").glob("*.msgpack")):
+            PolicyRuntime.load(path)
+
+
+def test_a_missing_policy_file_is_refused_by_name(tmp_path):
+    missing = tmp_path / "nowhere.msgpack"
+    assert _refusal(missing) == f"policy file {str(missing)!r}: No such file or directory"
