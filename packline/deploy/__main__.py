@@ -4,14 +4,20 @@ Usage:
     python -m packline.deploy plant (--trace T ... | --suite NAME) [--endpoint URL]
         [--clock lockstep|realtime[:FACTOR]] [--deadline S|none] [--first-deadline S|none]
         [--fallback counterff|baseline] [--limit-accel] [--users FILE] [--cert-dir DIR]
-        [--trust-dir DIR] [--log DIR] [machine options]
+        [--trust-dir DIR] [--log DIR] [--wait-for-controller] [--lease-steps N]
+        [--live-port PORT] [machine options]
     python -m packline.deploy controller --policy P --endpoint URL [--shadow]
         [--user NAME] [--password-file F] [--cert-dir DIR] [--until-complete] [--log FILE]
-    python -m packline.deploy adduser --users FILE --user NAME [--password-file F]
+    python -m packline.deploy adduser --users FILE --user NAME [--password-file F] [--observer]
     python -m packline.deploy certs --cert-dir DIR
 
 Passwords come from a file or the environment variable PACKLINE_OPCUA_PASSWORD,
 never from the command line. Only ``plant`` imports JAX.
+
+Exit codes of ``controller``: 0 stopped or the plant completed; 2 a bad argument or
+input file (a missing or damaged policy, no password); 3 the plant's observation
+is not the policy's; 4 the plant refused the user (credentials, or an observer);
+5 the plant does not trust the controller's certificate.
 """
 
 from __future__ import annotations
@@ -34,6 +40,20 @@ def _seconds_or_none(text: str) -> float | None:
     value = float(text)
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"{text!r}: seconds >= 0 or none")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: a whole number >= 1")
+    return value
+
+
+def _port(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a TCP port, 0 to 65535 (0: any free one)")
     return value
 
 
@@ -79,6 +99,23 @@ def _plant_args(sub) -> None:
     p.add_argument("--trust-dir", metavar="DIR", help="trust only client certificates here")
     p.add_argument("--log", metavar="DIR", help="write NAME.profile.csv and NAME.run.json")
     p.add_argument("--linger", type=float, default=1.0, help="seconds to serve after the end")
+    p.add_argument(
+        "--wait-for-controller",
+        action="store_true",
+        help="realtime: stay Idle until the first command (up to --first-deadline)",
+    )
+    p.add_argument(
+        "--lease-steps",
+        type=_positive_int,
+        default=3,
+        help="steps without the holder's command after which its control lapses (default 3)",
+    )
+    p.add_argument(
+        "--live-port",
+        type=_port,
+        default=None,
+        help="serve the read-only live view on http://127.0.0.1:PORT/ (default: none)",
+    )
     p.add_argument("--gamma", type=float, default=1.0, help="control delay [s]")
     p.add_argument("--delta", type=float, default=8.0, help="planned delay [s]")
     p.add_argument("--history", type=int, default=30, help="observation frames")
@@ -122,6 +159,7 @@ def parser() -> argparse.ArgumentParser:
     a.add_argument("--users", required=True, metavar="FILE")
     a.add_argument("--user", required=True)
     a.add_argument("--password-file", metavar="F")
+    a.add_argument("--observer", action="store_true", help="may read and subscribe, not command")
     c = sub.add_parser("certs", help="make the plant's and a controller's certificates")
     c.add_argument("--cert-dir", required=True, metavar="DIR")
     return p
@@ -154,11 +192,11 @@ def _plant(args) -> int:
         inflow_source=args.inflow_source, seed=args.seed, fallback=args.fallback,
     )  # fmt: skip
     clock = ClockOptions(args.clock, args.deadline, args.first_deadline, args.limit_accel,
-                         args.linger)  # fmt: skip
+                         args.linger, args.wait_for_controller, args.lease_steps)  # fmt: skip
     longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
     line = Line(machine, ts.trace_capacity(longest))
     log = Path(args.log) if args.log else None
-    plant = Plant(line, traces, args.endpoint, security, clock, log)
+    plant = Plant(line, traces, args.endpoint, security, clock, log, args.live_port)
     rows = run_plant(plant)
     for r in rows:
         print(f"{r['name']}: packed {r['products_packed']}, lost {r['products_lost']}, "
@@ -172,6 +210,7 @@ def _plant(args) -> int:
 def _controller(args) -> int:
     from packline.deploy.controller import (
         AccessDenied,
+        CertificateRefused,
         ControllerOptions,
         SpecMismatch,
         load_runtime,
@@ -204,6 +243,9 @@ def _controller(args) -> int:
     except AccessDenied as err:
         print(f"error: {err}", file=sys.stderr)
         return 4
+    except CertificateRefused as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 5
     except KeyboardInterrupt:
         pass
     return 0
@@ -219,7 +261,8 @@ def main(argv=None) -> int:
         return _controller(args)
     if args.command == "adduser":
         try:
-            sec.add_user(args.users, args.user, sec.read_password(args.password_file))
+            role = "observer" if args.observer else "operator"
+            sec.add_user(args.users, args.user, sec.read_password(args.password_file), role)
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2

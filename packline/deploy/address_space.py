@@ -96,6 +96,11 @@ VARIABLES: tuple[VarDef, ...] = (
     VarDef("Status/LastCommandStep", VT.Int64, STEP, "the step LastCommand was chosen at"),
     VarDef("Status/InCommand", VT.String, TEXT,
            "who commanded the last step: policy, fallback or shadow"),
+    VarDef("Status/CommandedBy", VT.String, TEXT,
+           "the session (user, client application URI) whose command the last step "
+           "executed; empty when the fallback commanded it"),
+    VarDef("Status/ControlOwner", VT.String, TEXT,
+           "the session holding control (RequestControl); empty when none does"),
     VarDef("Status/Heartbeat", VT.Int64, ONE, "counts up every 0.25 s while the plant serves"),
     VarDef("Admin/ProdProcessedCount", VT.Int32, PIECE, "PackML: boxes out (the packages)"),
     VarDef("Admin/ProdDefectiveCount", VT.Int32, PIECE,
@@ -115,7 +120,8 @@ VARIABLES: tuple[VarDef, ...] = (
     VarDef("Admin/RejectedCommands", VT.Int32, ONE,
            "commands and shadow reports rejected by the safety layer"),
     VarDef("Admin/RefusedRequests", VT.Int32, ONE,
-           "requests refused by security (bad credentials, anonymous calls)"),
+           "requests refused: credentials, certificate, anonymous or observer calls, "
+           "and commands or control requests of a session not in control"),
     VarDef("Admin/AccelLimitedSteps", VT.Int32, STEP, "commands held to a_B,max (--limit-accel)"),
     VarDef("Admin/MaxAbsAccel", VT.Double, M_PER_S2, "max |a_B| at control instants so far"),
     VarDef("Admin/AccelViolations", VT.Int32, STEP, "control steps with |a_B| > a_B,max"),
@@ -137,6 +143,11 @@ VARIABLES: tuple[VarDef, ...] = (
 METHODS = {
     "SetMachSpeed": "command the box belt speed for step Step (executes gamma + delta later)",
     "ReportShadowSpeed": "report what the policy would command for Step; never executed",
+}
+# Methods under Control without inputs: name -> meaning.
+CONTROL_METHODS = {
+    "RequestControl": "take control (or renew it): BadLocked while another session holds it",
+    "ReleaseControl": "give control back (the fallback commands until a session takes it)",
 }
 
 _SPEC_UNITS = {
@@ -304,8 +315,9 @@ async def build(
         server: an initialised asyncua server.
         obs_dim: D, the observation's length.
         spec: the observation spec (written once into its JSON and typed nodes).
-        methods: a handler for each name of :data:`METHODS`, called with the
-            parent's NodeId and the input Variants.
+        methods: a handler for each name of :data:`METHODS` and
+            :data:`CONTROL_METHODS`, called with the parent's NodeId and the input
+            Variants.
 
     Returns:
         The typed variables by path (the spec's included, already written).
@@ -327,6 +339,8 @@ async def build(
         await control.add_method(
             ua.NodeId(f"{MACHINE}.Control.{name}", ns), name, methods[name], _arguments(), []
         )
+    for name in CONTROL_METHODS:
+        await control.add_method(ua.NodeId(f"{MACHINE}.Control.{name}", ns), name, methods[name])
     return MachineNodes(ns, out)
 
 
@@ -345,4 +359,6 @@ def markdown_table() -> str:
     for name, meaning in METHODS.items():
         rows.append(f"| `Control/{name}(Step, Speed)` | method (Int64, Double) | MTS (m/s) | "
                     f"{meaning} |")  # fmt: skip
+    for name, meaning in CONTROL_METHODS.items():
+        rows.append(f"| `Control/{name}()` | method (no inputs) | C62 | {meaning} |")
     return "\n".join(rows)

@@ -5,8 +5,11 @@ on another observation (``PolicyRuntime.check_spec``), subscribes to the control
 step and the observation (paired by their common SourceTimestamp), computes each
 action with the numpy runtime and calls ``SetMachSpeed(step, speed)``; with
 ``shadow`` it calls ``ReportShadowSpeed`` instead, which the plant logs and never
-executes. Each step is logged (step, action, speed, round trip in ms). When the
-plant goes away it reconnects with exponential backoff.
+executes. Before commanding it takes control (``RequestControl``); while another
+session holds it the controller stands by (each step logged ``standby``) and asks
+again when ``Status/ControlOwner`` is empty. Each step is logged (step, action,
+speed, round trip in ms). When the plant goes away it reconnects with exponential
+backoff; a refused identity or certificate ends it.
 
 Imports: numpy, asyncua and :mod:`packline.deploy.runtime` (no jax, flax, train, eval).
 """
@@ -41,6 +44,21 @@ class SpecMismatch(RuntimeError):
 
 class AccessDenied(RuntimeError):
     """The plant refused the controller's identity: retrying would not help."""
+
+
+class CertificateRefused(RuntimeError):
+    """The plant does not trust the controller's certificate: retrying would not help."""
+
+
+_CERTIFICATE_ERRORS = tuple(
+    getattr(ua.uaerrors, name)
+    for name in (
+        "BadCertificateUntrusted", "BadCertificateInvalid", "BadCertificateRevoked",
+        "BadCertificateTimeInvalid", "BadCertificateUriInvalid", "BadCertificateUseNotAllowed",
+        "BadSecurityChecksFailed",
+    )
+)  # fmt: skip
+_NOT_IN_CONTROL = (ua.uaerrors.BadLocked, ua.uaerrors.BadRequestNotAllowed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +96,7 @@ class _Pairing:
         self.pending: dict[str, dict] = {"step": {}, "obs": {}}
         self.done: set = set()
         self.state: int | None = None
+        self.owner: str | None = None  # Status/ControlOwner: "" when nobody holds control
         self.state_changed = asyncio.Event()
 
     def datachange_notification(self, node, val, data) -> None:
@@ -85,6 +104,9 @@ class _Pairing:
         if role == "state":
             self.state = val
             self.state_changed.set()
+            return
+        if role == "owner":
+            self.owner = val
             return
         ts = data.monitored_item.Value.SourceTimestamp
         if role not in ("step", "obs") or ts is None or ts in self.done:
@@ -128,7 +150,9 @@ class Controller:
 
         Raises:
             SpecMismatch: the plant's observation spec does not match the policy.
-            AccessDenied: the plant refused the identity (bad credentials).
+            AccessDenied: the plant refused the identity (bad credentials, or an
+                observer, who may not command).
+            CertificateRefused: the plant does not trust the certificate.
         """
         first, cap = self.options.backoff_s
         delay = first
@@ -138,7 +162,7 @@ class Controller:
                 delay = first
                 if complete:
                     return
-            except (SpecMismatch, AccessDenied):
+            except (SpecMismatch, AccessDenied, CertificateRefused):
                 raise
             except (OSError, asyncio.TimeoutError, ua.UaError, ConnectionError) as err:
                 _log.warning("plant %s: %r; retrying in %.1f s", self.options.endpoint, err, delay)
@@ -182,6 +206,12 @@ class Controller:
         except (ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadIdentityTokenRejected) as err:
             raise AccessDenied(f"{self.options.endpoint} refused user {self.options.user!r}: "
                                f"{type(err).__name__}") from None  # fmt: skip
+        except _CERTIFICATE_ERRORS as err:
+            cert = self.options.certificate.cert if self.options.certificate else None
+            raise CertificateRefused(
+                f"{self.options.endpoint} refused the controller's certificate {cert}: "
+                f"{type(err).__name__} (add it to the plant's --trust-dir)"
+            ) from None
         self.sessions += 1
         try:
             ns = await client.get_namespace_index(asp.NAMESPACE)
@@ -191,6 +221,7 @@ class Controller:
                 asp.node_id(ns, "Control/ControlStep"): "step",
                 asp.node_id(ns, "Control/Observation"): "obs",
                 asp.node_id(ns, "Status/StateCurrent"): "state",
+                asp.node_id(ns, "Status/ControlOwner"): "owner",
                 asp.node_id(ns, "Status/Heartbeat"): "beat",  # keeps the subscription fresh
             }
             handler = _Pairing(nodes, queue)
@@ -221,8 +252,11 @@ class Controller:
         control = client.get_node(asp.node_id(ns, "Control"))
         name = "ReportShadowSpeed" if self.options.shadow else "SetMachSpeed"
         method = asp.node_id(ns, f"Control/{name}")
+        request = asp.node_id(ns, "Control/RequestControl")
         v_min, v_max = float(prior.v_min), float(prior.v_max)
         can_call = self.options.user is not None
+        commanding = can_call and not self.options.shadow
+        in_control = commanding and await self._take_control(control, request)
         while not (lost.is_set() or self._stop.is_set()):
             if self.options.until_complete and handler.state == PACKML_COMPLETE:
                 return True
@@ -230,16 +264,28 @@ class Controller:
             if item is None:
                 continue
             step, obs, seen = item
+            if commanding and not in_control and handler.owner == "":
+                in_control = await self._take_control(control, request)
+            if commanding and not in_control:
+                self.out.write(f"step={step} standby (control held by {handler.owner!r})\n")
+                self.out.flush()
+                continue
             try:
                 action = self.runtime.act(obs, prior)
             except ValueError as err:  # e.g. a non-finite observation: the plant falls back
                 _log.warning("step %d: no action (%s)", step, err)
                 self.out.write(f"step={step} skipped\n")
+                if in_control:  # the heartbeat that keeps the lease
+                    in_control = await self._take_control(control, request)
                 continue
             speed = v_min + (action + 1.0) * 0.5 * (v_max - v_min)
             status = "shadow" if self.options.shadow else "ok"
             if can_call:
                 status = await self._call(control, method, step, speed, status)
+            if status.startswith("refused:"):  # the lease lapsed (or was never granted)
+                in_control = False
+                if status == "refused:BadRequestNotAllowed":  # nobody holds it: ask at once
+                    handler.owner = ""
             ms = 1000.0 * (time.perf_counter() - seen)
             self.steps += 1
             self.out.write(
@@ -248,10 +294,29 @@ class Controller:
             self.out.flush()
         return False
 
+    async def _take_control(self, control, request) -> bool:
+        """RequestControl: True when granted, False while another session holds control.
+
+        Raises:
+            AccessDenied: the user may not command (an observer).
+        """
+        try:
+            await control.call_method(request)
+        except _NOT_IN_CONTROL as err:
+            _log.info("standing by: %s", type(err).__name__)
+            return False
+        except ua.uaerrors.BadUserAccessDenied:
+            raise AccessDenied(f"{self.options.endpoint}: user {self.options.user!r} may not "
+                               "command (an observer)") from None  # fmt: skip
+        _log.info("in control of %s", self.options.endpoint)
+        return True
+
     async def _call(self, control, method, step: int, speed: float, status: str) -> str:
         args = (ua.Variant(step, ua.VariantType.Int64), ua.Variant(speed, ua.VariantType.Double))
         try:
             await control.call_method(method, *args)
+        except _NOT_IN_CONTROL as err:
+            return f"refused:{type(err).__name__}"
         except ua.UaStatusCodeError as err:
             self.rejected += 1
             return f"rejected:{type(err).__name__}"

@@ -17,6 +17,7 @@ rejection counts, conservation).
 from __future__ import annotations
 
 import asyncio
+import collections
 import csv
 import dataclasses
 import json
@@ -44,7 +45,7 @@ _log = logging.getLogger("packline.deploy.plant")
 FALLBACKS = ("counterff", "baseline")
 _PROFILE_COLUMNS = (
     "step", "time_s", "action", "command_m_per_s", "source", "shadow_m_per_s",
-    "round_trip_ms", "rejected",
+    "round_trip_ms", "rejected", "commanded_by",
 )  # fmt: skip
 
 
@@ -187,6 +188,10 @@ class ClockOptions:
             plant is Idle until then); None waits forever.
         limit_accel: hold each command within a_B,max of the previous one.
         linger_s: seconds to keep serving after the last trace (clients read the end).
+        wait_for_controller: realtime: stay Idle at step 0 until the first answer
+            (up to ``first_deadline_s``), then start the clock (lockstep always waits).
+        lease_steps: steps in a row without the holder's command after which its
+            control lapses (the fallback commands them meanwhile).
     """
 
     realtime: float | None = None
@@ -194,6 +199,8 @@ class ClockOptions:
     first_deadline_s: float | None = None
     limit_accel: bool = False
     linger_s: float = 1.0
+    wait_for_controller: bool = False
+    lease_steps: int = 3
 
     @property
     def label(self) -> str:
@@ -211,7 +218,9 @@ class StepRecord:
     source: Source
     shadow: float | None
     round_trip_ms: float | None
-    rejected: int
+    rejected: int  # commands rejected that were for this step (whenever they came)
+    by: str = ""  # the session whose command executed ("" for the fallback)
+    executed: float = math.nan  # executed box belt speed v_B at k, m/s
 
 
 def _python(v):
@@ -236,92 +245,140 @@ class Plant:
         traces: the traces to serve, one after another.
         endpoint: ``opc.tcp://HOST:PORT``.
         security: users and certificates.
-        clock: lockstep or realtime, deadlines, the accel limit.
+        clock: lockstep or realtime, deadlines, the lease, the accel limit.
         log_dir: where each trace's profile and run.json go (None: nowhere).
+        live_port: serve the live view on 127.0.0.1 at this port (None: no view;
+            0: a free port, then :attr:`live_url` says which).
     """
 
     def __init__(self, line: Line, traces: list, endpoint: str, security: Security,
-                 clock: ClockOptions, log_dir: Path | None = None):  # fmt: skip
+                 clock: ClockOptions, log_dir: Path | None = None,
+                 live_port: int | None = None):  # fmt: skip
         self.line, self.traces, self.endpoint = line, traces, endpoint
         self.security, self.clock, self.log_dir = security, clock, log_dir
+        self.live_port = live_port
+        self.live_url: str | None = None
         self.server: PlantServer | None = None
         self.results: list[dict] = []
         self.records: list[StepRecord] = []
         self.current_step = -1
+        self.trace_name = ""
         self.started = False  # a first command came (lockstep) or the clock started
         self._counts = dict(policy=0, fallback=0, shadow=0, limited=0, rejected=0)
+        self._rejected_at: collections.Counter = collections.Counter()
 
     async def serve(self) -> list[dict]:
         """Serve every trace, then report Complete; the run.json rows of each trace."""
+        from packline.deploy import live
+
         self.line.load(self.traces[0])
         self.line.compile()
         self.server = PlantServer(self.endpoint, self.line.spec(), self.line.limits(),
-                                  self.security, on_reject=self._rejected)  # fmt: skip
+                                  self.security, on_reject=self._rejected,
+                                  lease_steps=self.clock.lease_steps,
+                                  on_beat=self._admin)  # fmt: skip
         await self.server.start()
+        view = None
         try:
+            if self.live_port is not None:
+                view = await live.start(self, self.live_port)
+                self.live_url = view.url
+                _log.info("live view on %s", view.url)
             for i, trace in enumerate(self.traces):
                 self.results.append(await self._run(i, trace))
             self.server.gate.idle()
             await self.server.write({"Status/StateCurrent": PACKML_COMPLETE})
             await asyncio.sleep(self.clock.linger_s)
         finally:
+            if view is not None:
+                await view.stop()
             await self.server.stop()
         return self.results
 
-    def _rejected(self) -> None:
+    def _rejected(self, step: int) -> None:
+        """A rejected command for ``step``: counted in the trace and at that step's row."""
         self._counts["rejected"] += 1
+        in_trace = 0 <= step < self.line.steps
+        self._rejected_at[step if in_trace else max(self.current_step, 0)] += 1
 
     async def _run(self, index: int, trace) -> dict:
-        """Replay one trace over OPC UA; its run.json row."""
+        """Replay one trace over OPC UA; its run.json row (written on SIGTERM too)."""
         if index > 0:
             self.line.load(trace)
         self._counts = dict.fromkeys(self._counts, 0)
-        self.records = []
+        self._rejected_at = collections.Counter()
+        self.records, self.trace_name = [], trace.name
         deadline = self.clock.deadline_s
         await self.server.write({
             "Control/TraceName": trace.name, "Control/RunIndex": index,
             "Control/RunCount": len(self.traces), "Control/StepsTotal": self.line.steps,
             "Control/DeadlineS": -1.0 if deadline is None else float(deadline),
         })  # fmt: skip
-        refused0 = self.server.refusals.total
+        refused0 = dict(self.server.refusals.counts)
         period = None if self.clock.realtime is None else 1.0 / self.clock.realtime
         t0 = time.monotonic()
-        for k in range(self.line.steps):
-            tick = None if period is None else t0 + (k + 1) * period
-            self.records.append(await self._control_step(k, index == 0 and k == 0, tick))
-            if tick is not None:
-                await asyncio.sleep(max(tick - time.monotonic(), 0.0))
-        wall = time.monotonic() - t0
-        row = self._row(trace, wall, self.server.refusals.total - refused0)
-        await self.server.write(self._status(Source(self.records[-1].source)))
+        try:
+            for k in range(self.line.steps):
+                idle = not self.started
+                tick = None if period is None else t0 + (k + 1) * period
+                self.records.append(await self._control_step(k, idle, tick))
+                if idle and period is not None and self.clock.wait_for_controller:
+                    t0 = time.monotonic() - period  # the clock starts at the first answer
+                    tick = t0 + period
+                if tick is not None:
+                    await asyncio.sleep(max(tick - time.monotonic(), 0.0))
+        except asyncio.CancelledError:
+            if self.records:  # SIGTERM: the profile and run file of the trace so far
+                self.results.append(self._finish(trace, time.monotonic() - t0, refused0, True))
+            raise
+        row = self._finish(trace, time.monotonic() - t0, refused0, False)
+        await self.server.write(self._status(self.records[-1]))
+        return row
+
+    def _finish(self, trace, wall: float, refused0: dict, interrupted: bool) -> dict:
+        """The trace's row, its records' rejections by step, and its logs."""
+        for r in self.records:
+            r.rejected = self._rejected_at.get(r.step, 0)
+        refused = collections.Counter(self.server.refusals.counts)
+        refused.subtract(refused0)
+        row = self._row(trace, wall, {k: v for k, v in refused.items() if v})
+        row["interrupted"] = interrupted
         if self.log_dir is not None:
             self._write_logs(trace.name, row)
         return row
 
-    def _timeout(self, first: bool, tick: float | None) -> float | None:
-        wait = self.clock.first_deadline_s if first and tick is None else self.clock.deadline_s
+    def _timeout(self, idle: bool, tick: float | None) -> float | None:
+        if idle and (tick is None or self.clock.wait_for_controller):
+            return self.clock.first_deadline_s
+        wait = self.clock.deadline_s
         if tick is not None:
             left = max(tick - time.monotonic(), 0.0)
             wait = left if wait is None else min(wait, left)
         return wait
 
-    async def _control_step(self, k: int, first: bool, tick: float | None) -> StepRecord:
+    async def _control_step(self, k: int, idle: bool, tick: float | None) -> StepRecord:
         """Publish step k, wait for its command, and step the line with the one chosen."""
         self.current_step = k
-        last = Source(self.records[-1].source) if self.records else None
-        rejected0 = self._counts["rejected"]
+        last = self.records[-1] if self.records else None
+        gate = self.server.gate
         await self.server.publish(k, self.line.view["obs"], self._status(last))
-        answer = await self.server.gate.wait(self._timeout(first, tick))
+        answer = await gate.wait(self._timeout(idle, tick))
         if not self.started:
             self.started = True
             await self.server.write({"Status/StateCurrent": PACKML_EXECUTE})
         action, speed, source = self._decide(answer)
         self._counts[source.value] += 1
+        executed = float(self.line.view["speed"])
         self.line.step(action)
-        shadow = answer.speed if answer is not None and answer.shadow else None
-        rtt = answer.round_trip_ms if answer is not None else None
-        return StepRecord(k, action, speed, source, shadow, rtt,
-                          self._counts["rejected"] - rejected0)  # fmt: skip
+        policy = source is Source.POLICY
+        lapsed = self.server.end_step(policy)
+        report = answer if answer is not None and answer.shadow else gate.shadow_report
+        shadow = report.speed if report is not None else None
+        rtt = answer.round_trip_ms if answer is not None and not idle else None  # Idle: no
+        by = answer.by if policy else ""
+        if lapsed is not None:
+            await self.server.write({"Status/ControlOwner": self.server.owner})
+        return StepRecord(k, action, speed, source, shadow, rtt, 0, by, executed)
 
     def _decide(self, answer: Answer | None) -> tuple[np.float32, float, Source]:
         """(action, speed, source) of the step: the policy's command or the fallback's."""
@@ -340,12 +397,10 @@ class Plant:
                 speed, action = held, line.action_of_speed(held)
         return action, speed, source
 
-    def _status(self, last: Source | None) -> dict:
+    def _status(self, last: StepRecord | None) -> dict:
         """The Status and Admin variables at the current instant, typed as declared."""
         v, p = self.line.view, self.line.params
-        s = v["summary"]
         per_min = 60.0 / float(p.box_pitch)
-        c = self._counts
         return {
             "Status/StateCurrent": PACKML_EXECUTE if self.started else 4,
             "Status/CurMachSpeed": float(np.float32(float(v["speed"]) * per_min)),
@@ -354,7 +409,16 @@ class Plant:
             "Status/BeltSpeedCommand": float(v["in_force"]),
             "Status/LastCommand": float(v["last_command"]),
             "Status/LastCommandStep": self.line.k - 1,
-            "Status/InCommand": "" if last is None else last.value,
+            "Status/InCommand": "" if last is None else last.source.value,
+            "Status/CommandedBy": "" if last is None else last.by,
+            **self._admin(),
+        }
+
+    def _admin(self) -> dict:
+        """The Admin counters and the control owner now (published each step and beat)."""
+        s, c = self.line.view["summary"], self._counts
+        return {
+            "Status/ControlOwner": self.server.owner,
             "Admin/ProdProcessedCount": s["boxes_out"],
             "Admin/ProdDefectiveCount": s["lost_empty_boxes"] + s["lost_partial_boxes"],
             "Admin/ProductsDetected": s["products_detected"],
@@ -374,7 +438,7 @@ class Plant:
             "Admin/AccelViolations": s["accel_violations"],
         }
 
-    def _row(self, trace, wall_s: float, refused: int) -> dict:
+    def _row(self, trace, wall_s: float, refused: dict) -> dict:
         """The run.json row of a finished trace (eval.run's row keys, and the plant's)."""
         o, p, v = self.line.options, self.line.params, self.line.view
         rtts = [r.round_trip_ms for r in self.records if r.round_trip_ms is not None]
@@ -397,7 +461,11 @@ class Plant:
             fallback_steps=self._counts["fallback"],
             shadow_steps=self._counts["shadow"],
             rejected_commands=self._counts["rejected"],
-            refused_requests=refused,
+            refused_requests=sum(refused.values()),
+            refused_by_reason=refused,
+            commanded_by=dict(collections.Counter(r.by for r in self.records if r.by)),
+            lease_steps=self.clock.lease_steps,
+            lease_lapses=self.server.lease.lapses,
             accel_limited_steps=self._counts["limited"],
             round_trip_ms_median=statistics.median(rtts) if rtts else None,
             round_trip_ms_p99=float(np.percentile(rtts, 99)) if rtts else None,
@@ -418,6 +486,7 @@ class Plant:
                     r.step, f"{r.step * dk:g}", _f32(r.action), repr(r.command), r.source.value,
                     "" if r.shadow is None else repr(r.shadow),
                     "" if r.round_trip_ms is None else f"{r.round_trip_ms:.3f}", r.rejected,
+                    r.by,
                 ])  # fmt: skip
         (self.log_dir / f"{name}.run.json").write_text(json.dumps(row, indent=2))
 

@@ -102,12 +102,14 @@ class Answer:
         speed: the commanded speed, m/s.
         shadow: a shadow report (what the policy would command), not a command.
         round_trip_ms: wall time from opening the step to this answer.
+        by: the session that sent it (user and client application URI), or "".
     """
 
     step: int
     speed: float
     shadow: bool
     round_trip_ms: float
+    by: str = ""
 
 
 class CommandGate:
@@ -129,6 +131,7 @@ class CommandGate:
         self._log = log or (lambda msg: None)
         self._opened_at = 0.0
         self._done: asyncio.Future | None = None
+        self.shadow_report: Answer | None = None  # kept while a controller holds control
 
     @property
     def rejected_total(self) -> int:
@@ -139,6 +142,7 @@ class CommandGate:
         """Start waiting on ``step`` (the plant has just published it)."""
         self.step = step
         self.is_open = True
+        self.shadow_report = None
         self._opened_at = time.perf_counter()
         self._done = asyncio.get_running_loop().create_future()
 
@@ -159,25 +163,33 @@ class CommandGate:
         self._log(f"rejected ({reason.value}): {detail}")
         return reason
 
-    def offer(self, step: int, speed: float, shadow: bool = False) -> Reason | None:
+    def offer(
+        self, step: int, speed: float, shadow: bool = False, by: str = "", ends: bool = True
+    ) -> Reason | None:
         """A command (or shadow report) for ``step``: None if taken, else why not.
 
         A valid one answers the open step and ends the wait; a non-finite or
-        out-of-range one for the open step ends the wait with no answer.
+        out-of-range one for the open step ends the wait with no answer. A shadow
+        report with ``ends`` False (a controller holds control) is checked and kept
+        as :attr:`shadow_report` but leaves the wait to the command.
         """
         what = "shadow report" if shadow else "command"
-        detail = f"{what} step={step} speed={speed!r} (plant at step {self.step})"
+        detail = f"{what} step={step} speed={speed!r} (plant at step {self.step}) by {by!r}"
         if self.step < 0:
             return self.reject(Reason.IDLE, detail)
         reason = check_command(step, speed, self.step, self.is_open, self.limits)
         if reason is not None:
             self.reject(reason, detail)
-            if reason in (Reason.NOT_FINITE, Reason.OUT_OF_RANGE):
+            if reason in (Reason.NOT_FINITE, Reason.OUT_OF_RANGE) and (ends or not shadow):
                 self.close()
             return reason
         ms = 1000.0 * (time.perf_counter() - self._opened_at)
+        answer = Answer(step, float(speed), shadow, ms, by)
+        if shadow and not ends:
+            self.shadow_report = answer
+            return None
         self.is_open = False
-        self._done.set_result(Answer(step, float(speed), shadow, ms))
+        self._done.set_result(answer)
         return None
 
     async def wait(self, timeout: float | None) -> Answer | None:
@@ -203,3 +215,59 @@ class CommandGate:
             if expire is not None:
                 expire.cancel()
             self.is_open = False
+
+
+class ControlLease:
+    """Who may command: one session at a time, until it releases or lapses.
+
+    A session takes control with :meth:`request` (granted when nobody holds it, or
+    when it holds it already: a renewal) and gives it back with :meth:`release`.
+    Each executed step the holder did not command counts as missed
+    (:meth:`step_done`), unless it renewed the lease meanwhile (:meth:`request`
+    again: the plant renews it with each of the holder's commands, even a late
+    one); after ``lapse_steps`` missed steps in a row the lease
+    lapses and another session may take control. Sessions are compared by identity.
+
+    Args:
+        lapse_steps: missed steps in a row after which the lease lapses (>= 1).
+    """
+
+    def __init__(self, lapse_steps: int = 3):
+        if lapse_steps < 1:
+            raise ValueError(f"lapse_steps must be >= 1, got {lapse_steps}")
+        self.lapse_steps = lapse_steps
+        self.holder: object | None = None
+        self.missed = 0
+        self.lapses = 0
+
+    def holds(self, who: object) -> bool:
+        """Whether ``who`` holds control now."""
+        return self.holder is not None and self.holder is who
+
+    def request(self, who: object) -> bool:
+        """Take or renew control; False while another session holds it."""
+        if self.holder is not None and self.holder is not who:
+            return False
+        self.holder, self.missed = who, 0
+        return True
+
+    def release(self, who: object) -> bool:
+        """Give control back; False when ``who`` does not hold it."""
+        if not self.holds(who):
+            return False
+        self.holder, self.missed = None, 0
+        return True
+
+    def step_done(self, commanded_by_holder: bool) -> object | None:
+        """Count one executed step; the session whose lease lapsed now, else None."""
+        if self.holder is None:
+            return None
+        if commanded_by_holder:
+            self.missed = 0
+            return None
+        self.missed += 1
+        if self.missed < self.lapse_steps:
+            return None
+        lapsed, self.holder, self.missed = self.holder, None, 0
+        self.lapses += 1
+        return lapsed

@@ -10,6 +10,12 @@
   (the plant offers that one and an unsecured one for anonymous reading): a user
   token on an unsecured channel, an unknown user or a wrong password fails at
   session activation with BadUserAccessDenied (:class:`PasswordUserManager`).
+* A user is an ``operator`` (may take control and command) or an ``observer``
+  (read and subscribe only): the users file marks an observer with ``:observer``
+  after its record, and :class:`CommandRuleset` refuses its calls and writes.
+* With a trust list, a client certificate that is not in it (nor issued by one in
+  it) is refused at session creation (:class:`TrustList`), counted, and logged in
+  one line.
 * Every refusal is counted (:class:`Refusals`) and published by the plant.
 
 Certificates are self-signed application certificates (:func:`make_certificates`,
@@ -19,10 +25,12 @@ asyncua's helpers over ``cryptography``).
 from __future__ import annotations
 
 import collections
+import contextvars
 import dataclasses
 import hashlib
 import hmac
 import ipaddress
+import logging
 import os
 import secrets
 import socket
@@ -33,6 +41,8 @@ from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User,
 from asyncua.server.user_managers import UserManager
 
 PASSWORD_ENV = "PACKLINE_OPCUA_PASSWORD"
+ROLES = ("operator", "observer")  # may command; may only read and subscribe
+_log = logging.getLogger("packline.deploy.plant")
 _SCRYPT = dict(n=2**14, r=8, p=1)
 _MUTATING = (
     ua.ObjectIds.CallRequest_Encoding_DefaultBinary,
@@ -62,10 +72,15 @@ def verify_password(password: str, record: str) -> bool:
 
 
 def read_users(path: str | os.PathLike) -> dict[str, str]:
-    """The users file: one ``name:record`` a line, ``#`` comments and blank lines skipped.
+    """The users file: one ``name:record[:role]`` a line, ``#`` comments and blanks skipped.
+
+    Returns:
+        name -> record (the scrypt record, with ``:observer`` after it for an
+        observer; :func:`split_record` parts them).
 
     Raises:
-        ValueError: a malformed line (its number), a duplicate name, or an unreadable file.
+        ValueError: a malformed line (its number), an unknown role, a duplicate
+            name, or an unreadable file.
     """
     users: dict[str, str] = {}
     try:
@@ -79,21 +94,39 @@ def read_users(path: str | os.PathLike) -> dict[str, str]:
         name, sep, record = line.partition(":")
         if not sep or not name or not record.startswith("scrypt$"):
             raise ValueError(f"users file {path}, line {number}: expected NAME:scrypt$...")
+        role = record.partition(":")[2]
+        if role and role not in ROLES:
+            raise ValueError(f"users file {path}, line {number}: role {role!r}, not {ROLES}")
         if name in users:
             raise ValueError(f"users file {path}, line {number}: user {name!r} twice")
         users[name] = record
     return users
 
 
-def add_user(path: str | os.PathLike, name: str, password: str) -> None:
-    """Add ``name`` to the users file (made with mode 0600 if missing), or replace it."""
+def split_record(record: str) -> tuple[str, str]:
+    """A users-file record as (scrypt record, role); the role is ``operator`` unless marked."""
+    hashed, _, role = record.partition(":")
+    return hashed, role or "operator"
+
+
+def add_user(path: str | os.PathLike, name: str, password: str, role: str = "operator") -> None:
+    """Add ``name`` to the users file (made with mode 0600 if missing), or replace it.
+
+    Args:
+        path: the users file.
+        name: the user name (no colon, no surrounding blanks).
+        password: its password (only a salted hash is stored).
+        role: ``operator`` (may command) or ``observer`` (read and subscribe only).
+    """
     if not name or ":" in name or name != name.strip():
         raise ValueError(f"user name {name!r}: no colon, no surrounding blanks")
     if not password:
         raise ValueError("empty password")
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: one of {ROLES}")
     path = Path(path)
     users = read_users(path) if path.exists() else {}
-    users[name] = hash_password(password)
+    users[name] = hash_password(password) + ("" if role == "operator" else f":{role}")
     text = "".join(f"{n}:{r}\n" for n, r in users.items())
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -122,9 +155,14 @@ def read_password(password_file: str | os.PathLike | None, env: str = PASSWORD_E
 
 
 class Refusals:
-    """Counts of refused requests by reason (``auth``: bad credentials at activation,
-    ``insecure``: a user token on an unsecured channel, ``anonymous``: an anonymous
-    call or write)."""
+    """Counts of refused requests by reason.
+
+    ``auth``: bad credentials at activation; ``insecure``: a user token on an
+    unsecured channel; ``certificate``: a client certificate not trusted;
+    ``anonymous``: an anonymous call or write; ``observer``: a call or write by an
+    observer; ``control``: a command, control request or release by a session that
+    may not (another holds control, or it does not).
+    """
 
     def __init__(self) -> None:
         self.counts: collections.Counter = collections.Counter()
@@ -135,6 +173,43 @@ class Refusals:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+
+@dataclasses.dataclass(eq=False)
+class Identity(User):
+    """An authenticated session's user: its name, role and client application URI.
+
+    One object per activated session (compared by identity), so two sessions of
+    the same user are told apart by ``number``.
+    """
+
+    app_uri: str = ""
+    observer: bool = False
+    number: int = 0
+
+    @property
+    def label(self) -> str:
+        """``user (application URI) #number``: how the plant names the session."""
+        return f"{self.name} ({self.app_uri or 'no application URI'}) #{self.number}"
+
+
+# The user of the request being processed: set by CommandRuleset.check_validity, which
+# asyncua calls in the connection's task before it runs the request (a method's handler
+# runs in that task, so it reads its own caller even while other sessions interleave).
+CALLER: contextvars.ContextVar[User | None] = contextvars.ContextVar("caller", default=None)
+
+
+def application_uri(certificate: bytes) -> str:
+    """The application URI in a DER certificate's subject alternative names ("" if none)."""
+    from cryptography import x509
+
+    try:
+        cert = x509.load_der_x509_certificate(certificate)
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    except (ValueError, x509.ExtensionNotFound):
+        return ""
+    uris = san.value.get_values_for_type(x509.UniformResourceIdentifier)
+    return uris[0] if uris else ""
 
 
 class PasswordUserManager(UserManager):
@@ -149,6 +224,7 @@ class PasswordUserManager(UserManager):
     def __init__(self, users: dict[str, str], refusals: Refusals):
         self.users = dict(users)
         self.refusals = refusals
+        self.sessions = 0
 
     def get_user(self, iserver, username=None, password=None, certificate=None) -> User | None:
         """The session's user, or None to refuse it."""
@@ -158,14 +234,18 @@ class PasswordUserManager(UserManager):
             self.refusals.add("insecure")
             return None
         record = self.users.get(username or "")
-        if record is None or password is None or not verify_password(password, record):
+        hashed, role = split_record(record) if record is not None else ("", "")
+        if record is None or password is None or not verify_password(password, hashed):
             self.refusals.add("auth")
             return None
-        return User(role=UserRole.User, name=username)
+        self.sessions += 1
+        return Identity(role=UserRole.User, name=username, app_uri=application_uri(certificate),
+                        observer=role == "observer", number=self.sessions)  # fmt: skip
 
 
 class CommandRuleset(PermissionRuleset):
-    """Anonymous users read, browse and subscribe; calls and writes need a user."""
+    """Anonymous users and observers read, browse and subscribe; calls and writes need
+    an operator."""
 
     def __init__(self, refusals: Refusals):
         user_ids = {ua.NodeId(i) for i in USER_TYPES}
@@ -175,12 +255,66 @@ class CommandRuleset(PermissionRuleset):
 
     def check_validity(self, user, action_type_id, body) -> bool:
         """Whether ``user`` may send a request of type ``action_type_id``."""
+        CALLER.set(user)
         role = getattr(user, "role", UserRole.Anonymous)
-        allowed = self._user if role in (UserRole.User, UserRole.Admin) else self._anonymous
+        observer = getattr(user, "observer", False)
+        operator = role in (UserRole.User, UserRole.Admin) and not observer
+        allowed = self._user if operator else self._anonymous
         if action_type_id in allowed:
             return True
-        self.refusals.add("anonymous" if role == UserRole.Anonymous else "forbidden")
+        anonymous = role == UserRole.Anonymous
+        reason = "observer" if observer else "anonymous" if anonymous else "forbidden"
+        self.refusals.add(reason)
         return False
+
+
+class TrustList:
+    """The plant's certificate validator: trust only the client certificates in a folder.
+
+    A certificate is trusted when its DER bytes equal one in the folder (``*.der``,
+    ``*.pem``, ``*.crt``) or when a certificate there issued it. A refused one is
+    counted (``certificate``), logged in one line, and refused with
+    BadCertificateUntrusted; asyncua's own trust store, which logs a traceback for
+    each attempt, is not used.
+
+    Args:
+        folder: the trusted certificates.
+        refusals: where a refusal is counted.
+    """
+
+    def __init__(self, folder: Path, refusals: Refusals):
+        from cryptography import x509
+
+        self.refusals = refusals
+        self.trusted: list = []
+        for f in sorted(Path(folder).iterdir()):
+            data = f.read_bytes() if f.suffix in (".der", ".pem", ".crt") else b""
+            if data.startswith(b"-----BEGIN CERTIFICATE"):
+                self.trusted.append(x509.load_pem_x509_certificate(data))
+            elif data:
+                self.trusted.append(x509.load_der_x509_certificate(data))
+
+    def is_trusted(self, cert) -> bool:
+        """Whether ``cert`` (an ``x509.Certificate``) is in the list or issued by one in it."""
+        for t in self.trusted:
+            if t == cert:
+                return True
+            try:
+                cert.verify_directly_issued_by(t)
+                return True
+            except Exception:  # InvalidSignature, or another key type or issuer
+                continue
+        return False
+
+    async def __call__(self, cert, app_description) -> None:
+        from asyncua.common.utils import ServiceError
+
+        if self.is_trusted(cert):
+            return
+        self.refusals.add("certificate")
+        _log.info("refused client certificate %s (%s): not in the trust list",
+                  cert.subject.rfc4514_string(), app_description.ApplicationUri)  # fmt: skip
+        raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,7 +5,9 @@ it what to publish at each control step and awaits its :class:`~.safety.CommandG
 which the ``SetMachSpeed`` and ``ReportShadowSpeed`` methods feed. It runs an
 unsecured endpoint (anonymous browse, read, subscribe) and, with a certificate, a
 Basic256Sha256 SignAndEncrypt endpoint for username sessions, the only ones that may
-call a method (:mod:`.security`).
+call a method (:mod:`.security`). One session at a time holds control
+(``RequestControl`` / ``ReleaseControl``, a :class:`~.safety.ControlLease`): only its
+commands reach the gate; shadow reports need no lease.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from asyncua import Server, ua
 
 from packline.deploy import address_space as asp
 from packline.deploy import security as sec
-from packline.deploy.safety import CommandGate, Reason, SpeedLimits
+from packline.deploy.safety import CommandGate, ControlLease, Reason, SpeedLimits
 
 _log = logging.getLogger("packline.deploy.plant")
 HEARTBEAT_S = 0.25
@@ -66,7 +68,11 @@ class PlantServer:
         spec: the observation spec (``packline.deploy.spec.observation_spec``).
         limits: the speed range and accel limit commands are checked against.
         security: users and certificates.
-        on_reject: called after each rejected command (to publish the counters).
+        on_reject: called with the step a rejected command was for (the open step
+            when it names none of this trace).
+        lease_steps: missed steps in a row after which the holder loses control.
+        on_beat: called every heartbeat; the variables it returns are published
+            (those changed since the last beat), so counters move while Idle too.
     """
 
     def __init__(
@@ -75,7 +81,9 @@ class PlantServer:
         spec: dict,
         limits: SpeedLimits,
         security: Security,
-        on_reject: Callable[[], None] | None = None,
+        on_reject: Callable[[int], None] | None = None,
+        lease_steps: int = 3,
+        on_beat: Callable[[], dict] | None = None,
     ):
         self.endpoint = endpoint
         self.spec = spec
@@ -86,11 +94,15 @@ class PlantServer:
         self.listening = False
         self._server: Server | None = None
         self._heartbeat: asyncio.Task | None = None
-        self._on_reject = on_reject or (lambda: None)
+        self._on_reject = on_reject or (lambda step: None)
+        self._on_beat = on_beat or dict
+        self._beat_values: dict = {}
+        self.lease = ControlLease(lease_steps)
 
     async def start(self) -> None:
         """Build the address space and listen."""
         users = sec.PasswordUserManager(self.security.users, self.refusals)
+        self.users = users
         server = Server(user_manager=users)
         await server.init()
         server.set_endpoint(self.endpoint)
@@ -107,8 +119,11 @@ class PlantServer:
         server.set_security_policy(policies, permission_ruleset=sec.CommandRuleset(self.refusals))
         server.set_identity_tokens(tokens)
         if self.security.trust_dir is not None:
-            await self._trust(server, self.security.trust_dir)
-        methods = {"SetMachSpeed": self._set_speed, "ReportShadowSpeed": self._report_shadow}
+            server.set_certificate_validator(sec.TrustList(self.security.trust_dir, self.refusals))
+        methods = {
+            "SetMachSpeed": self._set_speed, "ReportShadowSpeed": self._report_shadow,
+            "RequestControl": self._request_control, "ReleaseControl": self._release_control,
+        }  # fmt: skip
         obs_dim = int(self.spec["obs_dim"])
         self.nodes = await asp.build(server, obs_dim, self.spec, methods)
         await self.write({"Status/StateCurrent": PACKML_IDLE, "Status/UnitModeCurrent": 1})
@@ -117,16 +132,6 @@ class PlantServer:
         self.listening = True
         self._heartbeat = asyncio.create_task(self._beat())
         _log.info("plant serving on %s", self.endpoint)
-
-    @staticmethod
-    async def _trust(server: Server, folder: Path) -> None:
-        from asyncua.crypto.truststore import TrustStore
-        from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
-
-        store = TrustStore([folder], [])
-        await store.load()
-        opts = CertificateValidatorOptions.TRUSTED | CertificateValidatorOptions.PEER_CLIENT
-        server.set_certificate_validator(CertificateValidator(opts, store))
 
     async def stop(self) -> None:
         """Stop listening (clients see the connection go)."""
@@ -144,7 +149,25 @@ class PlantServer:
         while True:
             await asyncio.sleep(HEARTBEAT_S)
             n += 1
-            await self.write({"Status/Heartbeat": n})
+            values = self._on_beat()
+            changed = {k: v for k, v in values.items() if self._beat_values.get(k) != v}
+            self._beat_values.update(values)
+            await self.write({"Status/Heartbeat": n, **changed})
+
+    @property
+    def owner(self) -> str:
+        """The label of the session holding control ("" when none does)."""
+        holder = self.lease.holder
+        return "" if holder is None else holder.label
+
+    def end_step(self, commanded_by_holder: bool) -> str | None:
+        """Count an executed step against the lease; the lapsed holder's label, if it lapsed."""
+        lapsed = self.lease.step_done(commanded_by_holder)
+        if lapsed is None:
+            return None
+        _log.info("control of %s lapsed after %d steps without its command",
+                  lapsed.label, self.lease.lapse_steps)  # fmt: skip
+        return lapsed.label
 
     async def write(self, values: dict, when: datetime.datetime | None = None) -> None:
         """Write variables by path, each with its declared type (TypeError otherwise)."""
@@ -165,8 +188,24 @@ class PlantServer:
         await self.write({"Control/ControlStep": step}, when)
         await self.write(status, when)
 
+    def _refuse_control(self, caller, what: str) -> ua.StatusCode:
+        """Count and log a control refusal: BadLocked while another session holds control."""
+        self.refusals.add("control")
+        who = getattr(caller, "label", repr(caller))
+        held = self.lease.holder is not None
+        _log.info("refused %s by %s: control %s", what, who,
+                  f"held by {self.owner}" if held else "not taken")  # fmt: skip
+        code = ua.StatusCodes.BadLocked if held else ua.StatusCodes.BadRequestNotAllowed
+        return ua.StatusCode(code)
+
     def _answer(self, args: tuple, shadow: bool):
         """A method call's inputs offered to the gate: [] if taken, else a Bad status."""
+        caller = sec.CALLER.get()
+        if not shadow and not self.lease.holds(caller):
+            return self._refuse_control(caller, "a command")
+        if not shadow:
+            self.lease.request(caller)  # any command of the holder renews its lease, late too
+        by = getattr(caller, "label", "")
         ok = (
             len(args) == 2
             and isinstance(args[0], ua.Variant)
@@ -174,14 +213,20 @@ class PlantServer:
             and isinstance(args[1], ua.Variant)
             and args[1].VariantType == ua.VariantType.Double
         )
+        step = self.gate.step
         if not ok:
             got = [getattr(a, "VariantType", type(a)).name for a in args]
+            value = getattr(args[0], "Value", None) if args else None
+            if isinstance(value, int) and not isinstance(value, bool):
+                step = value
             reason = self.gate.reject(Reason.TYPE, f"arguments {got}, expected [Int64, Double]")
         else:
-            reason = self.gate.offer(int(args[0].Value), float(args[1].Value), shadow=shadow)
+            step = int(args[0].Value)
+            ends = not shadow or self.lease.holder is None
+            reason = self.gate.offer(step, float(args[1].Value), shadow, by, ends)
         if reason is None:
             return []
-        self._on_reject()
+        self._on_reject(step)
         return ua.StatusCode(_STATUS_OF[reason])
 
     async def _set_speed(self, parent, *args):
@@ -189,3 +234,21 @@ class PlantServer:
 
     async def _report_shadow(self, parent, *args):
         return self._answer(args, shadow=True)
+
+    async def _request_control(self, parent, *args):
+        caller = sec.CALLER.get()
+        renewal = self.lease.holds(caller)
+        if not isinstance(caller, sec.Identity) or not self.lease.request(caller):
+            return self._refuse_control(caller, "a control request")
+        if not renewal:
+            _log.info("control taken by %s", caller.label)
+        await self.write({"Status/ControlOwner": caller.label})
+        return []
+
+    async def _release_control(self, parent, *args):
+        caller = sec.CALLER.get()
+        if not self.lease.release(caller):
+            return self._refuse_control(caller, "a control release")
+        _log.info("control released by %s", caller.label)
+        await self.write({"Status/ControlOwner": ""})
+        return []

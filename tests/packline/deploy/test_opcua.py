@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 
 import pytest
 from asyncua import Client, ua
@@ -19,11 +20,11 @@ from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from packline import trace_scenario as ts
 from packline import traces as tr
 from packline.deploy import address_space as asp
-from packline.deploy import local
+from packline.deploy import live, local
 from packline.deploy import security as sec
 from packline.deploy.plant import ClockOptions, Line, MachineOptions, Plant
 from packline.deploy.safety import Answer, Reason, Source
-from packline.deploy.server import Security
+from packline.deploy.server import HEARTBEAT_S, Security
 
 TRACE = tr.suite_trace_paths("validation")[0]  # scenario_1
 
@@ -90,6 +91,10 @@ def test_a_lockstep_run_replays_exactly_as_the_profile_of_its_commands(
     assert (row["policy_steps"], row["fallback_steps"], row["shadow_steps"]) == (steps, 0, 0)
     assert row["rejected_commands"] == 0 and row["products_detected"] == len(trace)
     assert len((tmp_path / "ctl.log").read_text().splitlines()) == steps
+    assert plant.records[0].round_trip_ms is None  # step 0 waited Idle: no round trip
+    assert all(r.round_trip_ms is not None for r in plant.records[1:])
+    (session,) = row["commanded_by"]  # one session commanded every step
+    assert row["commanded_by"][session] == steps and session.startswith(local.USER + " (urn:")
     profile = tmp_path / "log" / f"{trace.name}.profile.csv"
     replay = _scenario(
         _eval_run(f"profile:{profile}", trace, tmp_path / "p.json"), tmp_path / "p.json"
@@ -102,28 +107,37 @@ def test_a_lockstep_run_replays_exactly_as_the_profile_of_its_commands(
     assert abs(row["products_lost"] - ref["products_lost"]) <= 1
 
 
-def test_a_killed_controller_falls_back_and_a_restarted_one_takes_control_again(
+def test_one_controller_commands_a_second_stands_by_and_takes_over_when_the_lease_lapses(
     line, creds, traces, tmp_path
 ):
     trace = traces[120]
-    plant = _plant(line, creds, [trace], ClockOptions(deadline_s=1.0))
+    clock = ClockOptions(realtime=10.0, wait_for_controller=True, lease_steps=3, linger_s=0.2)
+    plant = _plant(line, creds, [trace], clock)
     thread = local.PlantThread(plant).start()
     first = _controller(plant.endpoint, creds, tmp_path / "a.log")
-    thread.wait_for(lambda: plant.current_step >= 20, 300, "step 20")
+    thread.wait_for(lambda: plant._counts["policy"] >= 1, 300, "the first in control")
+    second = _controller(plant.endpoint, creds, tmp_path / "b.log")
+    thread.wait_for(lambda: plant.server.refusals.counts["control"] >= 1, 300, "a refusal")
+    step = plant.current_step + 5
+    thread.wait_for(lambda: plant.current_step >= step, 300, f"step {step}")
     first.kill()
     first.wait(10)
     killed_at = plant.current_step
-    thread.wait_for(lambda: plant._counts["fallback"] >= 2, 60, "two fallback steps")
-    second = _controller(plant.endpoint, creds, tmp_path / "b.log")
     (row,) = thread.join(600)
     second.terminate()
     assert second.wait(30) == 0
     src = [r.source.value for r in plant.records]
     assert len(src) == ts.replay_steps(trace.times_s, line.params.cfg)  # the run completed
     fb = [i for i, s in enumerate(src) if s == "fallback"]
-    assert fb and fb[0] in (killed_at, killed_at + 1)  # the next step had no command
+    assert fb and killed_at <= fb[0] <= killed_at + 2  # the next steps had no command
     assert set(src[: fb[0]]) == {"policy"} and set(src[fb[0] : fb[-1] + 1]) == {"fallback"}
-    assert fb[-1] < len(src) - 10 and set(src[fb[-1] + 1 :]) == {"policy"}  # back in control
+    assert 3 <= len(fb) <= 5  # the lease lapsed after 3 missed steps, then the second took over
+    assert set(src[fb[-1] + 1 :]) == {"policy"}
+    by = [r.by for r in plant.records]
+    assert len(set(by[: fb[0]])) == 1 and len(set(by[fb[-1] + 1 :])) == 1
+    assert by[0] != by[-1] and row["lease_lapses"] == 1 and len(row["commanded_by"]) == 2
+    assert "standby" in (tmp_path / "b.log").read_text()  # it never commanded meanwhile
+    assert row["refused_by_reason"]["control"] >= 1 and row["rejected_commands"] == 0
     assert row["fallback_steps"] == len(fb) and row["policy_steps"] == len(src) - len(fb)
     assert row["products_detected"] == len(trace)
     assert row["conservation_products"] == [0, 0] and row["conservation_boxes"] == [0, 0]
@@ -173,11 +187,24 @@ def test_late_nan_out_of_range_and_other_step_commands_are_rejected_and_counted(
         while not (plant.current_step == k and gate_of().is_open):
             await asyncio.sleep(0.002)
 
+    async def idle_counters():
+        async with Client(plant.endpoint) as anonymous:
+            ns = await anonymous.get_namespace_index(asp.NAMESPACE)
+            control = anonymous.get_node(asp.node_id(ns, "Control"))
+            with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                await control.call_method(asp.node_id(ns, "Control/RequestControl"))
+            await asyncio.sleep(3 * HEARTBEAT_S)
+            node = anonymous.get_node(asp.node_id(ns, "Admin/RefusedRequests"))
+            return await node.read_value()
+
     async def scenario():
+        assert await idle_counters() == plant.server.refusals.total >= 1
+        assert not plant.started  # published while Idle, with no step
         c = await _secure_client(plant.endpoint, creds)
         ns = await c.get_namespace_index(asp.NAMESPACE)
         control = c.get_node(asp.node_id(ns, "Control"))
         method = asp.node_id(ns, "Control/SetMachSpeed")
+        await control.call_method(asp.node_id(ns, "Control/RequestControl"))
 
         async def call(step, speed, step_type=ua.VariantType.Int64):
             args = ua.Variant(step, step_type), ua.Variant(speed, ua.VariantType.Double)
@@ -212,7 +239,8 @@ def test_late_nan_out_of_range_and_other_step_commands_are_rejected_and_counted(
     src = [r.source.value for r in plant.records]
     assert src[:4] == ["fallback", "fallback", "policy", "fallback"] and "policy" not in src[3:]
     assert plant.records[2].command == 0.14
-    assert [r.rejected for r in plant.records[:5]] == [1, 1, 1, 0, 2]
+    # by the step each was for: step 7's came at step 2, step 3's late one at step 4
+    assert [r.rejected for r in plant.records[:8]] == [1, 1, 0, 1, 1, 0, 0, 1]
     assert row["fallback_steps"] == len(src) - 1
 
 
@@ -294,3 +322,160 @@ def test_round_trip_of_one_lockstep_step(line):
     got = local.round_trip_ms(30, line=line)
     assert got["n"] >= 25 and 0.0 < got["median"] <= got["p99"] <= got["max"] < 1000.0
     assert (got["target_median"], got["target_p99"]) == (5.0, 20.0)
+
+
+class _Poller:
+    """Polls the live view's data endpoint from a thread while a plant runs."""
+
+    def __init__(self, plant, thread):
+        import threading
+
+        self.plant, self.bodies, self.errors = plant, [], []
+        thread.wait_for(lambda: plant.live_url is not None, 120, "the live view")
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+
+    def _poll(self):
+        import urllib.request
+
+        plant = self.plant
+        while not self._done.is_set() and len(self.bodies) < 2000:  # bounded
+            if len(plant.results) == len(plant.traces):
+                break  # the run is over: the view goes with the plant
+            try:
+                with urllib.request.urlopen(self.plant.live_url + "data.json", timeout=5) as r:
+                    self.bodies.append(json.loads(r.read()))
+            except OSError as err:
+                self.errors.append(err)
+            self._done.wait(0.05)
+
+    def stop(self) -> list[dict]:
+        self._done.set()
+        self._thread.join(10)
+        return self.bodies
+
+
+def _logged(path) -> list[tuple[int, float | None, str]]:
+    """(step, speed, status) of each controller log line that answered a step (sent a call)."""
+    out = []
+    for ln in path.read_text().splitlines():
+        if "speed=" not in ln:
+            continue  # standby or skipped: nothing sent
+        fields = dict(f.split("=", 1) for f in ln.split() if "=" in f)
+        status = ln.split()[-1]
+        speed = float(fields["speed"]) if "speed" in fields else None
+        out.append((int(fields["step"]), speed, status))
+    return out
+
+
+@pytest.mark.parametrize(
+    "clock",
+    [
+        ClockOptions(deadline_s=0.001, linger_s=0.5),
+        ClockOptions(realtime=200.0, wait_for_controller=True, linger_s=0.5),
+    ],
+    ids=["lockstep-1ms", "realtime-200"],
+)
+def test_every_command_answered_good_is_executed_at_the_deadline(
+    line, creds, traces, tmp_path, clock
+):
+    """Issue 37 item 1: hammer the deadline, with the live view polled meanwhile."""
+    trace = traces[120]
+    plant = _plant(line, creds, [trace], clock)
+    plant.live_port = 0
+    thread = local.PlantThread(plant).start()
+    poller = _Poller(plant, thread)
+    ctl = _controller(plant.endpoint, creds, tmp_path / "ctl.log", "--until-complete")
+    (row,) = thread.join(600)
+    assert ctl.wait(60) == 0
+    bodies = poller.stop()
+    logged = _logged(tmp_path / "ctl.log")
+    good = [(k, v) for k, v, status in logged if status == "ok"]
+    bad = [k for k, _, status in logged if status.startswith("rejected:")]
+    # a controller too slow for every step lets its lease lapse: refused until it asks again
+    refused = [k for k, _, status in logged if status.startswith("refused:")]
+    assert len(good) + len(bad) + len(refused) == len(logged)  # every answer is Good or Bad
+    assert plant.server.refusals.counts["control"] == len(refused)  # and every Bad counted
+    for k, speed in good:  # answered Good: executed, as commanded, by this session
+        r = plant.records[k]
+        assert r.source is Source.POLICY and r.command == pytest.approx(speed, abs=1e-6), k
+    assert row["policy_steps"] == len(good)  # and nothing else was executed as the policy's
+    gate = plant.server.gate
+    assert gate.rejected_total == len(bad) and set(gate.rejected) <= {Reason.LATE, Reason.IDLE}
+    late = sum(r.rejected for r in plant.records)  # by the step each was for
+    assert late == row["rejected_commands"] <= len(bad)  # the rest came after the last step
+    assert row["fallback_steps"] == len(plant.records) - len(good)
+    assert plant.records[0].source is Source.POLICY  # it waited for the controller
+    print(f"{plant.clock.label}: {len(good)} ok, all executed; {len(bad)} rejected late, "
+          f"{len(refused)} refused")  # fmt: skip
+    assert not poller.errors and len(bodies) >= 3
+    steps = [b["step"] for b in bodies]
+    assert steps == sorted(steps) and steps[-1] > steps[0]  # it followed the run
+    for body in bodies:
+        series = body["series"]
+        assert len(series["t"]) == len(series["executed"]) == len(series["commanded"])
+        assert body["counters"]["policy_steps"] + body["counters"]["fallback_steps"] == len(
+            series["t"]
+        )
+    final = live.live_data(plant)  # what the endpoint sends now, the run done
+    assert final["trace"] == trace.name and len(final["series"]["t"]) == len(plant.records)
+    for key in ("rejected_commands", "fallback_steps", "boxes_out", "policy_steps"):
+        assert final["counters"][key] == row[key], key
+
+
+def test_the_live_view_serves_its_page_and_library_and_nothing_else(line, creds, traces):
+    import urllib.error
+    import urllib.request
+
+    plant = _plant(line, creds, [traces[10]], ClockOptions(deadline_s=None, linger_s=0.0))
+    plant.live_port = 0
+    thread = local.PlantThread(plant).start()
+    thread.wait_for(lambda: plant.live_url is not None, 120, "the live view")
+    page = urllib.request.urlopen(plant.live_url, timeout=10).read().decode()
+    assert (
+        "/uPlot.iife.min.js" in page
+        and "/data.json" in page
+        and "http" not in page.split("<body>")[1]
+    )  # nothing fetched from elsewhere
+    js = urllib.request.urlopen(plant.live_url + "uPlot.iife.min.js", timeout=10).read()
+    assert js.startswith(b"/*! https://github.com/leeoniya/uPlot (v1.6.32) */")
+    data = json.loads(urllib.request.urlopen(plant.live_url + "data.json", timeout=10).read())
+    assert data["state"] == "Idle" and data["control_owner"] == "" and data["series"]["t"] == []
+    req = urllib.request.Request(plant.live_url + "data.json", data=b"{}", method="POST")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=10)
+    assert err.value.code == 405  # read-only
+    assert plant.live_url.startswith("http://127.0.0.1:")
+    thread.stop()
+    thread.join(60)
+
+
+def test_sigterm_writes_the_profile_and_run_file_of_the_trace_in_progress(
+    line, creds, traces, tmp_path
+):
+    import os
+    import signal
+    import threading
+
+    from packline.deploy.plant import run_plant
+
+    clock = ClockOptions(deadline_s=0.02, first_deadline_s=0.02)  # no controller: fallback
+    plant = _plant(line, creds, [traces[40]], clock, tmp_path / "log")
+
+    def kill():
+        end = time.monotonic() + 120
+        while plant.current_step < 10 and time.monotonic() < end:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    killer = threading.Thread(target=kill, daemon=True)
+    killer.start()
+    rows = run_plant(plant)  # in this thread, as the command line runs it
+    killer.join(10)
+    (row,) = rows
+    assert row["interrupted"] and 10 <= row["replayed_s"] < 40
+    profile = (tmp_path / "log" / f"{traces[40].name}.profile.csv").read_text().splitlines()
+    assert profile[0].endswith(",rejected,commanded_by") and len(profile) == len(plant.records) + 1
+    saved = json.loads((tmp_path / "log" / f"{traces[40].name}.run.json").read_text())
+    assert saved["interrupted"] and saved["fallback_steps"] == len(plant.records)
