@@ -3,7 +3,7 @@
 Usage:
     python -m eval.commission --policy P [--suite validation | --trace FILE ...]
         [--deadline S|none] [--fallback counterff|baseline] [--shadow] [--log DIR]
-        [--json OUT] [--against RUN.json] [--timeout S]
+        [--json OUT] [--against RUN.json] [--timeout S] [--live-port PORT] [--no-checks]
 
 For the traces it starts ``python -m packline.deploy plant`` (lockstep, a secured
 endpoint, fresh certificates and a random password in a temporary folder) and
@@ -12,12 +12,20 @@ replay every trace, and prints Table I of the run (``eval.run``'s format) and, p
 trace, who commanded how many steps, the rejected commands and refused requests,
 the round trip and the conservation of products. ``--against`` compares with an
 ``eval.run --json`` of the same traces: boxes equal and lost products within 1.
+
+Before its controller starts, it checks who may command the plant (:func:`checks`,
+unless ``--no-checks``): an anonymous call and an observer's control request are
+refused, one operator takes control, a second is refused while it holds it (its
+request and its command: BadLocked), the first releases it, and every refusal is
+counted in ``Admin/RefusedRequests``. ``--live-port`` serves the plant's live view.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import secrets
 import subprocess
 import sys
 import tempfile
@@ -25,7 +33,9 @@ import time
 from pathlib import Path
 
 from eval import tables
+from packline.deploy import address_space as asp
 from packline.deploy import local
+from packline.deploy import security as sec
 
 
 def plant_argv(args, endpoint: str, creds: local.Credentials, log: Path) -> list[str]:
@@ -33,12 +43,115 @@ def plant_argv(args, endpoint: str, creds: local.Credentials, log: Path) -> list
     argv = [sys.executable, "-m", "packline.deploy", "plant", "--endpoint", endpoint,
             "--users", str(creds.users), "--cert-dir", str(creds.cert_dir), "--log", str(log),
             "--deadline", args.deadline, "--fallback", args.fallback]  # fmt: skip
+    if args.live_port is not None:
+        argv += ["--live-port", str(args.live_port)]
     return argv + (["--trace", *args.trace] if args.trace else ["--suite", args.suite])
 
 
-def run(args, folder: Path) -> list[dict]:
-    """Run the plant and the controller; the plant's run.json row of each trace."""
+# Who the checks connect as: (name, role); each gets its own random password.
+CHECK_USERS = (("standby", "operator"), ("watcher", "observer"))
+
+
+def add_check_users(creds: local.Credentials) -> dict[str, str]:
+    """A second operator and an observer in the users file; name -> password (kept here)."""
+    passwords = {}
+    for name, role in CHECK_USERS:
+        passwords[name] = secrets.token_urlsafe(24)
+        sec.add_user(creds.users, name, passwords[name], role)
+    return passwords
+
+
+async def _session(endpoint: str, creds: local.Credentials, user=None, password=None):
+    """An asyncua client (secured with the controller's certificate when ``user`` is given)."""
+    from asyncua import Client, ua
+    from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+
+    c = Client(endpoint, timeout=10)
+    c.application_uri = sec.APP_URI_CONTROLLER
+    if user is not None:
+        ctl = creds.cert_dir / "controller"
+        await c.set_security(SecurityPolicyBasic256Sha256, f"{ctl}.der", f"{ctl}.pem",
+                             mode=ua.MessageSecurityMode.SignAndEncrypt)  # fmt: skip
+        c.set_user(user)
+        c.set_password(password)
+    await c.connect()
+    return c
+
+
+async def _outcome(coro) -> str:
+    """``Good`` or the Bad status's name a call ended with."""
+    from asyncua import ua
+
+    try:
+        await coro
+    except ua.UaStatusCodeError as err:
+        return type(err).__name__
+    return "Good"
+
+
+async def checks(endpoint: str, creds: local.Credentials, passwords: dict[str, str],
+                 wait_s: float = 120.0) -> list[tuple[str, str, str]]:  # fmt: skip
+    """Who may command the plant, tried on the running plant: (check, expected, got) rows.
+
+    Waits up to ``wait_s`` for the plant to listen. Leaves nobody in control.
+    """
+    from asyncua import ua
+
+    end = time.monotonic() + wait_s
+    while True:
+        try:
+            anon = await _session(endpoint, creds)
+            break
+        except (OSError, asyncio.TimeoutError, ua.UaError):
+            if time.monotonic() > end:
+                raise RuntimeError(f"no plant listening on {endpoint} within {wait_s} s") from None
+            await asyncio.sleep(0.5)
+    ns = await anon.get_namespace_index(asp.NAMESPACE)
+    first = await _session(endpoint, creds, creds.user, creds.password)
+    second = await _session(endpoint, creds, "standby", passwords["standby"])
+    observer = await _session(endpoint, creds, "watcher", passwords["watcher"])
+    rows = []
+    try:
+        node = lambda c, path: c.get_node(asp.node_id(ns, path))  # noqa: E731
+        call = lambda c, name, *a: node(c, "Control").call_method(  # noqa: E731
+            asp.node_id(ns, f"Control/{name}"), *a
+        )
+        step = ua.Variant(0, ua.VariantType.Int64), ua.Variant(0.1, ua.VariantType.Double)
+        refused0 = await node(anon, "Admin/RefusedRequests").read_value()
+        rows.append(("anonymous RequestControl", "BadUserAccessDenied",
+                     await _outcome(call(anon, "RequestControl"))))  # fmt: skip
+        rows.append(("observer RequestControl", "BadUserAccessDenied",
+                     await _outcome(call(observer, "RequestControl"))))  # fmt: skip
+        rows.append(("operator RequestControl", "Good",
+                     await _outcome(call(first, "RequestControl"))))  # fmt: skip
+        owner = await node(anon, "Status/ControlOwner").read_value()
+        rows.append(("Status/ControlOwner names it", creds.user, owner.split(" ")[0]))
+        rows.append(("second operator RequestControl", "BadLocked",
+                     await _outcome(call(second, "RequestControl"))))  # fmt: skip
+        rows.append(("second operator SetMachSpeed", "BadLocked",
+                     await _outcome(call(second, "SetMachSpeed", *step))))  # fmt: skip
+        rows.append(("operator ReleaseControl", "Good",
+                     await _outcome(call(first, "ReleaseControl"))))  # fmt: skip
+        await asyncio.sleep(0.6)  # the plant publishes its counters every 0.25 s, Idle too
+        refused = await node(anon, "Admin/RefusedRequests").read_value()
+        rows.append(("Admin/RefusedRequests counted them", "+4", f"+{refused - refused0}"))
+    finally:
+        for c in (observer, second, first, anon):
+            await c.disconnect()
+    return rows
+
+
+def checks_table(rows: list[tuple[str, str, str]]) -> tuple[str, bool]:
+    """The checks as a table, and whether every one got what it expected."""
+    lines = [[c, e, g, "yes" if e == g else "x"] for c, e, g in rows]
+    ok = all(e == g for _, e, g in rows)
+    return "\n".join(tables.aligned(["check", "expected", "got", "ok"], lines)), ok
+
+
+def run(args, folder: Path) -> tuple[list[dict], list[tuple[str, str, str]]]:
+    """Run the plant, the checks and the controller; each trace's run.json row, the checks."""
     creds = local.make_credentials(folder / "credentials")
+    passwords = add_check_users(creds)
     log = Path(args.log) if args.log else folder / "log"
     endpoint = f"opc.tcp://127.0.0.1:{local.free_port()}"
     extra = ["--until-complete", "--log", str(log / "controller.log")]
@@ -48,22 +161,25 @@ def run(args, folder: Path) -> list[dict]:
     with open(log / "plant.err", "w") as plant_err, open(log / "controller.err", "w") as ctl_err:
         plant = subprocess.Popen(plant_argv(args, endpoint, creds, log), stdout=plant_err,
                                  stderr=subprocess.STDOUT)  # fmt: skip
-        ctl = subprocess.Popen(local.controller_argv(args.policy, endpoint, creds, *extra),
-                               stdout=ctl_err, stderr=subprocess.STDOUT)  # fmt: skip
+        ctl = None
         try:
+            rows = [] if args.no_checks else asyncio.run(checks(endpoint, creds, passwords))
+            ctl = subprocess.Popen(local.controller_argv(args.policy, endpoint, creds, *extra),
+                                   stdout=ctl_err, stderr=subprocess.STDOUT)  # fmt: skip
             code = plant.wait(args.timeout)
         finally:
             for proc in (plant, ctl):
-                if proc.poll() is None:
+                if proc is not None and proc.poll() is None:
                     proc.terminate()
-            ctl.wait(30)
+            if ctl is not None:
+                ctl.wait(30)
             plant.wait(30)
     if code != 0:
         raise RuntimeError(f"plant exited with {code}; see {log / 'plant.err'}")
     if ctl.returncode not in (0, -15):
         raise RuntimeError(f"controller exited with {ctl.returncode}; see {log / 'controller.err'}")
     names = _trace_names(args)
-    return [json.loads((log / f"{n}.run.json").read_text()) for n in names]
+    return [json.loads((log / f"{n}.run.json").read_text()) for n in names], rows
 
 
 def _trace_names(args) -> list[str]:
@@ -131,6 +247,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write {scenarios, summary} as JSON")
     p.add_argument("--against", metavar="RUN.json", help="an eval.run --json to compare with")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds for the whole run")
+    p.add_argument("--live-port", type=int, help="serve the plant's live view on this port")
+    p.add_argument("--no-checks", action="store_true", help="skip the who-may-command checks")
     return p
 
 
@@ -139,7 +257,8 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="commission-") as tmp:
         try:
-            rows = rows_with_checks(run(args, Path(tmp)))
+            plant_rows, checked = run(args, Path(tmp))
+            rows = rows_with_checks(plant_rows)
         except (RuntimeError, subprocess.TimeoutExpired) as err:
             print(f"error: {err}", file=sys.stderr)
             return 1
@@ -152,9 +271,19 @@ def main(argv=None) -> int:
     total = {k: sum(r[k] for r in rows) for k in ("fallback_steps", "rejected_commands")}
     print(f"fallback steps {total['fallback_steps']}, rejected commands "
           f"{total['rejected_commands']}; wall {time.monotonic() - t0:.0f} s")  # fmt: skip
+    reasons: dict[str, int] = {}
+    for r in rows:
+        for k, v in r.get("refused_by_reason", {}).items():
+            reasons[k] = reasons.get(k, 0) + v
+    print("refused requests by reason: " + (", ".join(f"{k} {v}" for k, v in
+          sorted(reasons.items())) or "none"))  # fmt: skip
     ok = True
+    if checked:
+        text, ok = checks_table(checked)
+        print(f"who may command the plant:\n{text}")
     if args.against:
-        text, ok = compare(rows, json.loads(Path(args.against).read_text()))
+        text, same = compare(rows, json.loads(Path(args.against).read_text()))
+        ok &= same
         print(f"against {args.against}:\n{text}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -41,3 +41,9 @@ def test_commission_runs_plant_and_controller_as_processes(tmp_path):
     assert (tmp_path / "log" / f"{trace.name}.profile.csv").is_file()
     steps = (tmp_path / "log" / "controller.log").read_text().splitlines()
     assert len(steps) == row["policy_steps"] and steps[-1].endswith(" ok")
+    # who may command: refused, counted, and the controller then took control
+    at = lines.index("who may command the plant:")
+    checks = lines[at + 2 : at + 10]
+    assert len(checks) == 8 and all(ln.rstrip().endswith("yes") for ln in checks), checks
+    assert row["refused_by_reason"] == {"anonymous": 1, "observer": 1, "control": 2}
+    assert list(row["commanded_by"]) and row["lease_lapses"] == 0
