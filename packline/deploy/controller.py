@@ -139,6 +139,7 @@ class Controller:
         self.steps = 0  # steps answered (commanded or reported)
         self.rejected = 0  # answers the plant refused
         self.sessions = 0  # sessions opened (1 + reconnections)
+        self.in_control = False  # holds the plant's control lease now
         self._stop = asyncio.Event()
 
     def stop(self) -> None:
@@ -231,6 +232,12 @@ class Controller:
             _log.info("controlling %s (%s)", self.options.endpoint, mode)
             return await self._serve(client, ns, prior, queue, handler, lost)
         finally:
+            if self.in_control:  # stopped or done: hand control back at once
+                self.in_control = False
+                release = asp.node_id(ns, "Control/ReleaseControl")
+                with contextlib.suppress(Exception):
+                    control = client.get_node(asp.node_id(ns, "Control"))
+                    await asyncio.wait_for(control.call_method(release), 1.0)
             with contextlib.suppress(Exception):
                 await client.disconnect()
 
@@ -256,7 +263,7 @@ class Controller:
         v_min, v_max = float(prior.v_min), float(prior.v_max)
         can_call = self.options.user is not None
         commanding = can_call and not self.options.shadow
-        in_control = commanding and await self._take_control(control, request)
+        self.in_control = commanding and await self._take_control(control, request)
         while not (lost.is_set() or self._stop.is_set()):
             if self.options.until_complete and handler.state == PACKML_COMPLETE:
                 return True
@@ -264,9 +271,9 @@ class Controller:
             if item is None:
                 continue
             step, obs, seen = item
-            if commanding and not in_control and handler.owner == "":
-                in_control = await self._take_control(control, request)
-            if commanding and not in_control:
+            if commanding and not self.in_control and handler.owner == "":
+                self.in_control = await self._take_control(control, request)
+            if commanding and not self.in_control:
                 self.out.write(f"step={step} standby (control held by {handler.owner!r})\n")
                 self.out.flush()
                 continue
@@ -275,15 +282,15 @@ class Controller:
             except ValueError as err:  # e.g. a non-finite observation: the plant falls back
                 _log.warning("step %d: no action (%s)", step, err)
                 self.out.write(f"step={step} skipped\n")
-                if in_control:  # the heartbeat that keeps the lease
-                    in_control = await self._take_control(control, request)
+                if self.in_control:  # the heartbeat that keeps the lease
+                    self.in_control = await self._take_control(control, request)
                 continue
             speed = v_min + (action + 1.0) * 0.5 * (v_max - v_min)
             status = "shadow" if self.options.shadow else "ok"
             if can_call:
                 status = await self._call(control, method, step, speed, status)
             if status.startswith("refused:"):  # the lease lapsed (or was never granted)
-                in_control = False
+                self.in_control = False
                 if status == "refused:BadRequestNotAllowed":  # nobody holds it: ask at once
                     handler.owner = ""
             ms = 1000.0 * (time.perf_counter() - seen)

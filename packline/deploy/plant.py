@@ -276,7 +276,7 @@ class Plant:
         self.server = PlantServer(self.endpoint, self.line.spec(), self.line.limits(),
                                   self.security, on_reject=self._rejected,
                                   lease_steps=self.clock.lease_steps,
-                                  on_beat=self._admin)  # fmt: skip
+                                  on_beat=self._beat)  # fmt: skip
         await self.server.start()
         view = None
         try:
@@ -414,11 +414,18 @@ class Plant:
             **self._admin(),
         }
 
+    def _beat(self) -> dict:
+        """What the heartbeat publishes when it changed: the counters and the control owner.
+
+        The owner is left out of each step's status (its notifications would reach
+        every subscriber each step); the server writes it when control changes hands.
+        """
+        return {**self._admin(), "Status/ControlOwner": self.server.owner}
+
     def _admin(self) -> dict:
-        """The Admin counters and the control owner now (published each step and beat)."""
+        """The Admin counters now (published each step, and each heartbeat when changed)."""
         s, c = self.line.view["summary"], self._counts
         return {
-            "Status/ControlOwner": self.server.owner,
             "Admin/ProdProcessedCount": s["boxes_out"],
             "Admin/ProdDefectiveCount": s["lost_empty_boxes"] + s["lost_partial_boxes"],
             "Admin/ProductsDetected": s["products_detected"],

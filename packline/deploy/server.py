@@ -242,7 +242,7 @@ class PlantServer:
             return self._refuse_control(caller, "a control request")
         if not renewal:
             _log.info("control taken by %s", caller.label)
-        await self.write({"Status/ControlOwner": caller.label})
+            await self.write({"Status/ControlOwner": caller.label})
         return []
 
     async def _release_control(self, parent, *args):
