@@ -291,7 +291,6 @@ def test_a_mismatched_policy_is_refused_with_the_reason(line, creds, traces, tmp
 
 
 def test_realtime_steps_on_the_wall_clock_whatever_comes(line, creds, traces, tmp_path):
-    import time
 
     plant = _plant(line, creds, [traces[10]], ClockOptions(realtime=10.0, linger_s=0.0))
     ctl = _controller(plant.endpoint, creds, tmp_path / "ctl.log")
