@@ -19,9 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from packline.machine import load_machine
+
+# The reference machine's layout (packline/machines/reference.toml); every module reads
+# the layout of its own line from EnvConfig (n_lanes, n_robots, n_layers, n_patterns).
 N_ROBOTS = 4
 N_LANES = 2
-N_FEATURES = 10  # 7 features + 3 presence flags
+N_FEATURES = 10  # the reference's frame: 8 + one inflow feature per lane
+FRAME_FIXED = 8  # features of a frame besides the inflow features (6 values, 3 flags, - 1)
 INFLOW_SOURCES = ("counter", "vision")
 PRODUCT_HEADWAY_S = 0.34  # the reference machine's minimum gap of one lane (170 mm at v_P)
 
@@ -31,6 +36,10 @@ class EnvConfig:
     """Shape-fixing configuration (hashable, static under jit).
 
     Attributes:
+        n_lanes: product lanes (each with its counter, inflow and trace column).
+        n_robots: robots along the product belt, in the order of x.
+        n_layers: layers of a box.
+        n_patterns: box patterns (box n takes pattern n mod n_patterns).
         dt: simulation tick in seconds (loop lengths depend on it).
         control_s: control step dk in seconds; must be a whole number of ticks.
         warmup_s: warm-up before t = 0, whole control steps.
@@ -55,6 +64,10 @@ class EnvConfig:
             policies were trained with, bit for bit). Both give the same line.
     """
 
+    n_lanes: int = 2
+    n_robots: int = 4
+    n_layers: int = 2
+    n_patterns: int = 2
     dt: float = 0.05
     control_s: float = 1.0
     warmup_s: float = 60.0
@@ -73,6 +86,9 @@ class EnvConfig:
     warmup_array: bool = False
 
     def __post_init__(self):
+        for name in ("n_lanes", "n_robots", "n_layers", "n_patterns"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
         if self.inflow_source not in INFLOW_SOURCES:
             raise ValueError(
                 f"inflow_source must be one of {INFLOW_SOURCES}, got {self.inflow_source!r}"
@@ -84,6 +100,11 @@ class EnvConfig:
             if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
                 unit = "dt" if name == "control_s" else "control_s"
                 raise ValueError(f"{name}={getattr(self, name)} must be a whole multiple of {unit}")
+
+    @property
+    def n_features(self) -> int:
+        """Features of one observation frame: 8 and one inflow feature per lane."""
+        return FRAME_FIXED + self.n_lanes
 
     @property
     def ticks_per_step(self) -> int:
@@ -110,10 +131,10 @@ class ScenarioParams:
 
     Attributes:
         use_trace: bool [] replay ``trace_ticks`` instead of randomising.
-        trace_ticks: int32 [2, C] detection ticks per lane (t = 0 at tick 0), padded
-            with a large sentinel.
-        trace_len: int32 [2] valid entries per lane.
-        warm_rate: float32 [2] products/s of the warm-up when replaying (mean over
+        trace_ticks: int32 [n_lanes, C] detection ticks per lane (t = 0 at tick 0),
+            padded with a large sentinel.
+        trace_len: int32 [n_lanes] valid entries per lane.
+        warm_rate: float32 [n_lanes] products/s of the warm-up when replaying (mean over
             the trace's first minute); ignored when randomising.
         rate_lo, rate_hi: float32 [] per-lane base rate range, products/min.
         cv_lo, cv_hi: float32 [] interarrival spread range (shifted exponential mix).
@@ -136,12 +157,12 @@ class ScenarioParams:
             line (no product on the belts or the infeed, the box belt at rest or at
             its nominal speed) whose inflow ramps up from zero (0: none).
         ramp_lo_s, ramp_hi_s: float32 [] range of a start-up's ramp, s.
-        rec_ticks: int32 [R, 2, C] detection ticks of R recordings a training
+        rec_ticks: int32 [R, n_lanes, C] detection ticks of R recordings a training
             episode may replay windows of (``train.recordings``; R = 0: none),
             padded with a large sentinel.
-        rec_first: int32 [R, 2, S] index of each lane's first detection at or
+        rec_first: int32 [R, n_lanes, S] index of each lane's first detection at or
             after each whole second s of a recording.
-        rec_len: int32 [R, 2] valid entries per lane.
+        rec_len: int32 [R, n_lanes] valid entries per lane.
         rec_span_s: int32 [R] a recording's duration, whole seconds.
         rec_fraction: float32 [] probability that an episode replays a window of
             a recording (needs R > 0).
@@ -190,9 +211,9 @@ class EnvParams:
     v_product: jnp.ndarray = None  # product belt speed, m/s
     product_headway_s: jnp.ndarray = None  # min time between products of one lane
     counter_lead_s: jnp.ndarray = None  # infeed counter -> vision, s (4.0 m at v_P)
-    robot_x: jnp.ndarray = None  # float32 [4] robot centres
-    robot_pattern: jnp.ndarray = None  # int32 [4] box parity served (0: even boxes)
-    robot_layer: jnp.ndarray = None  # int32 [4] 0 bottom, 1 top
+    robot_x: jnp.ndarray = None  # float32 [R] robot centres, increasing
+    robot_pattern: jnp.ndarray = None  # int32 [R] box pattern served (box n: n mod P)
+    robot_layer: jnp.ndarray = None  # int32 [R] layer filled (0 bottom .. L - 1 top)
     pick_half: jnp.ndarray = None  # half length of a pick window, m
     place_half: jnp.ndarray = None  # half length of a place window, m
     plan_x: jnp.ndarray = None  # planning point
@@ -230,16 +251,16 @@ class EnvParams:
     @property
     def v_nominal(self) -> jnp.ndarray:
         """Box belt speed matched to the nominal inflow, m/s."""
-        return matched_speed(2.0 * self.nominal_rate / 60.0, self)
+        return matched_speed(float(self.cfg.n_lanes) * self.nominal_rate / 60.0, self)
 
     @property
     def box_capacity_products(self) -> jnp.ndarray:
-        return 2 * self.slots_per_layer
+        return self.cfg.n_layers * self.slots_per_layer
 
 
 def matched_speed(products_per_s, params: EnvParams):
     """Box belt speed that supplies one slot per product, m/s."""
-    return products_per_s / (2.0 * params.slots_per_layer) * params.box_pitch
+    return products_per_s / (float(params.cfg.n_layers) * params.slots_per_layer) * params.box_pitch
 
 
 # ScenarioParams fields that make_params accepts as overrides (the randomisation).
@@ -253,11 +274,12 @@ SCENARIO_RANGES = (
 def default_scenario(cfg: EnvConfig) -> ScenarioParams:
     """Randomised inflow of the reference line (no trace)."""
     f = jnp.float32
+    n = cfg.n_lanes
     return ScenarioParams(
         use_trace=jnp.bool_(False),
-        trace_ticks=jnp.full((2, cfg.trace_capacity), 2**30, jnp.int32),
-        trace_len=jnp.zeros((2,), jnp.int32),
-        warm_rate=jnp.full((2,), 127.5 / 60.0, f),
+        trace_ticks=jnp.full((n, cfg.trace_capacity), 2**30, jnp.int32),
+        trace_len=jnp.zeros((n,), jnp.int32),
+        warm_rate=jnp.full((n,), 127.5 / 60.0, f),
         rate_lo=f(120.0),
         rate_hi=f(135.0),
         cv_lo=f(0.7),  # interarrival CV 0.19-0.28 at 127.5/min: the traces' 0.23-0.26
@@ -278,37 +300,16 @@ def default_scenario(cfg: EnvConfig) -> ScenarioParams:
         startup_prob=f(0.0),
         ramp_lo_s=f(30.0),
         ramp_hi_s=f(60.0),
-        rec_ticks=jnp.zeros((0, 2, 1), jnp.int32),
-        rec_first=jnp.zeros((0, 2, 1), jnp.int32),
-        rec_len=jnp.zeros((0, 2), jnp.int32),
+        rec_ticks=jnp.zeros((0, n, 1), jnp.int32),
+        rec_first=jnp.zeros((0, n, 1), jnp.int32),
+        rec_len=jnp.zeros((0, n), jnp.int32),
         rec_span_s=jnp.zeros((0,), jnp.int32),
         rec_fraction=f(0.0),
     )
 
 
+# EnvParams fields no machine file sets (the reward, the warm-up, the episode).
 _FLOAT_FIELDS = dict(
-    v_product=0.5,
-    product_headway_s=PRODUCT_HEADWAY_S,
-    counter_lead_s=8.0,
-    pick_half=0.40,
-    place_half=0.60,
-    plan_x=2.1,
-    product_checkout_x=6.5,
-    box_infeed_x=1.5,
-    box_checkout_x=6.7,
-    box_pitch=0.40,
-    cycle_s=0.65,
-    pick_at_s=0.30,
-    cycle_cv=0.0,
-    cycle_min_s=0.5,
-    hold_s=2.0,
-    v_min=0.0,
-    v_max=0.30,
-    a_drive=0.5,
-    a_max=0.05,
-    gamma_s=1.0,
-    delta_s=8.0,
-    nominal_rate=127.5,
     warm_speed=-1.0,
     inflow_hi=200.0,
     mu_prod=1.0,
@@ -318,15 +319,54 @@ _FLOAT_FIELDS = dict(
     mu_accel=0.0,
     episode_s=1800.0,
 )
+_INT_FIELDS = ("robot_pattern", "robot_layer", "slots_per_layer")
+_ARRAY_FIELDS = ("robot_x", "robot_pattern", "robot_layer")
+LAYOUT_FIELDS = ("n_lanes", "n_robots", "n_layers", "n_patterns")
 
 
-def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = None, **overrides):
-    """Build the reference machine's parameters, with overrides.
+def machine_config(machine, cfg: EnvConfig | None = None) -> EnvConfig:
+    """The static configuration of a machine (a name, a file or a ``Machine``).
+
+    The layout (lanes, robots, layers, patterns) is the machine's; a capacity or the
+    history set in ``cfg`` away from :class:`EnvConfig`'s default is kept (an explicit
+    choice), the others are the machine's.
+
+    Raises:
+        ValueError: ``cfg``'s layout differs from the machine's.
+        packline.machine.MachineError: a bad machine file.
+    """
+    m = load_machine(machine)
+    cfg = cfg or EnvConfig()
+    base = EnvConfig()
+    changes = {}
+    for name, value in m.cfg_fields().items():
+        mine = getattr(cfg, name)
+        if mine == getattr(base, name) or mine == value:
+            changes[name] = value
+        elif name in LAYOUT_FIELDS:
+            raise ValueError(
+                f"EnvConfig {name}={mine} differs from machine {m.name!r}'s {value} "
+                f"({m.source}): the layout comes from the machine file"
+            )
+    return dataclasses.replace(cfg, **changes)
+
+
+def make_params(
+    cfg: EnvConfig | None = None,
+    scenario: ScenarioParams | None = None,
+    machine=None,
+    **overrides,
+):
+    """Build a machine's parameters, with overrides.
 
     Args:
-        cfg: static configuration; ``EnvConfig()`` by default. Static fields may also
-            be given as overrides (``dt=0.025``, ``history=30``).
-        scenario: inflow source; randomised by default.
+        cfg: static configuration; the machine's (:func:`machine_config`) by default.
+            Static fields may also be given as overrides (``dt=0.025``, ``history=30``).
+        scenario: inflow source; randomised by default (at the machine's nominal
+            inflow range).
+        machine: a shipped machine's name (``"reference"``, ``"tray"``, ...), a
+            machine file's path, or a :class:`packline.machine.Machine`; None: the
+            reference line (``packline/machines/reference.toml``).
         **overrides: any field of :class:`EnvParams` (floats, arrays) or EnvConfig,
             or a randomisation range of :class:`ScenarioParams` (``SCENARIO_RANGES``).
 
@@ -335,26 +375,31 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
 
     Raises:
         ValueError: for an unknown field or values the machine cannot run with.
+        packline.machine.MachineError: a bad machine file (file, key and reason).
     """
-    cfg = cfg or EnvConfig()
+    m = load_machine(machine)
     cfg_fields = {f.name for f in dataclasses.fields(EnvConfig)}
     cfg_over = {k: overrides.pop(k) for k in list(overrides) if k in cfg_fields}
+    bad = sorted(k for k in cfg_over if k in LAYOUT_FIELDS)
+    if bad:
+        raise ValueError(f"{bad} come from the machine file, not from overrides")
+    cfg = machine_config(m, cfg)
     if cfg_over:
         cfg = dataclasses.replace(cfg, **cfg_over)
-    scenario = scenario or default_scenario(cfg)
+    machine_values = m.param_fields()
+    ranges = {k: machine_values.pop(k) for k in ("rate_lo", "rate_hi")}
+    if scenario is None:
+        scenario = default_scenario(cfg)
+        scenario = scenario.replace(**{k: jnp.float32(v) for k, v in ranges.items()})
     sc_over = {k: overrides.pop(k) for k in list(overrides) if k in SCENARIO_RANGES}
     if sc_over:
         cast = {k: jnp.asarray(v, getattr(scenario, k).dtype) for k, v in sc_over.items()}
         scenario = scenario.replace(**cast)
     values = {k: jnp.float32(v) for k, v in _FLOAT_FIELDS.items()}
-    values.update(
-        robot_x=jnp.array([2.5, 3.7, 4.9, 6.1], jnp.float32),
-        robot_pattern=jnp.array([0, 1, 0, 1], jnp.int32),
-        robot_layer=jnp.array([0, 0, 1, 1], jnp.int32),
-        slots_per_layer=jnp.int32(6),
-        obs_matching=jnp.bool_(True),
-        warmup_steps=jnp.int32(cfg.warmup_steps),
-    )
+    for k, v in machine_values.items():
+        dtype = jnp.int32 if k in _INT_FIELDS else jnp.float32
+        values[k] = jnp.asarray(v, dtype) if k in _ARRAY_FIELDS else dtype(v)
+    values.update(obs_matching=jnp.bool_(True), warmup_steps=jnp.int32(cfg.warmup_steps))
     for k, v in overrides.items():
         if k not in values:
             raise ValueError(f"unknown machine parameter {k!r}")
@@ -367,6 +412,7 @@ def make_params(cfg: EnvConfig | None = None, scenario: ScenarioParams | None = 
 def validate(params: EnvParams) -> None:
     """Refuse parameters the fixed shapes or the tick cannot represent (host side)."""
     cfg = params.cfg
+    _validate_layout(params)
     d = (float(params.gamma_s) + float(params.delta_s)) / cfg.control_s
     if abs(d - round(d)) > 1e-6 or d < 0:
         raise ValueError(
@@ -402,6 +448,22 @@ def validate(params: EnvParams) -> None:
         raise ValueError("v_min must not exceed v_max")
 
 
+def _validate_layout(params: EnvParams) -> None:
+    """Robot arrays of ``n_robots``, layers and patterns in range, one trace row a lane."""
+    cfg = params.cfg
+    for name in ("robot_x", "robot_pattern", "robot_layer"):
+        shape = tuple(np.shape(getattr(params, name)))
+        if shape != (cfg.n_robots,):
+            raise ValueError(f"{name} has shape {shape}, not ({cfg.n_robots},) (n_robots)")
+    for name, n in (("robot_layer", cfg.n_layers), ("robot_pattern", cfg.n_patterns)):
+        v = np.asarray(getattr(params, name))
+        if v.min() < 0 or v.max() >= n:
+            raise ValueError(f"{name} {v.tolist()} must lie in [0, {n})")
+    rows = params.scenario.trace_ticks.shape[0]
+    if rows != cfg.n_lanes or params.scenario.warm_rate.shape != (cfg.n_lanes,):
+        raise ValueError(f"the scenario has {rows} lanes, the machine {cfg.n_lanes}")
+
+
 def _validate_infeed(params: EnvParams) -> None:
     """The counter's lead is whole ticks, its window full at t = 0, the infeed big enough."""
     cfg = params.cfg
@@ -434,7 +496,7 @@ def _validate_infeed(params: EnvParams) -> None:
     sc = params.scenario
     if bool(sc.use_trace):
         ticks = np.asarray(sc.trace_ticks)
-        for lane in (0, 1):
+        for lane in range(cfg.n_lanes):
             t = ticks[lane, : int(sc.trace_len[lane])]
             if t.size:
                 ahead = np.searchsorted(t, t + lead, "right") - np.arange(t.size)

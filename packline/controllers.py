@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+from packline import boxes as bx
 from packline.belts import box_x
 from packline.config import EnvParams, matched_speed
 from packline.env import EnvState, action_of_speed, clipped_action_of_speed
@@ -117,16 +118,18 @@ def critical(state: EnvState, params: EnvParams, bp: BaselineParams) -> jnp.ndar
         bool [B].
     """
     b, rb = state.boxes, state.robots
+    n_layers = b.placed.shape[1]
     holding = rb.hand & ~rb.pending
     in_hand = (holding[:, None] & (rb.hand_box[:, None] == b.index[None, :]))[:, :, None] & (
-        params.robot_layer[:, None, None] == jnp.arange(2)[None, None, :]
+        params.robot_layer[:, None, None] == jnp.arange(n_layers)[None, None, :]
     )
     in_hand = jnp.sum(in_hand, axis=0).astype(jnp.int32)
     done = b.placed + jnp.where(bp.count_reserved, in_hand, b.reserved)
-    bottom_open = done[:, 0] < params.slots_per_layer
-    layer = jnp.where(bottom_open, 0, 1)
-    missing = params.slots_per_layer - jnp.where(bottom_open, done[:, 0], done[:, 1])
-    pattern = jnp.mod(b.index, 2)
+    # The open layer: the lowest not yet done (the top one once all are).
+    full_below = jnp.cumprod((done >= params.slots_per_layer).astype(jnp.int32), axis=1)
+    layer = jnp.minimum(jnp.sum(full_below, axis=1), n_layers - 1).astype(jnp.int32)
+    missing = params.slots_per_layer - bx.layer_col(done, layer)
+    pattern = bx.box_pattern(b, params)
     robot = (params.robot_pattern[None, :] == pattern[:, None]) & (
         params.robot_layer[None, :] == layer[:, None]
     )
@@ -168,7 +171,7 @@ def oracle(lead_s: float = 8.0, width_s: float = 10.0, factor: float = 1.0):
         t_exec = (state.step + ticks(params).delay_steps) * params.cfg.ticks_per_step
         hi = t_exec - to_ticks(lead_s - width_s / 2, dt)
         lo = hi - to_ticks(width_s, dt)
-        tt = params.scenario.trace_ticks  # int32 [2, N], padded after trace_len
+        tt = params.scenario.trace_ticks  # int32 [n_lanes, N], padded after trace_len
         recorded = jnp.arange(tt.shape[1])[None, :] < params.scenario.trace_len[:, None]
         count = jnp.sum(recorded & (tt >= lo) & (tt < hi)).astype(jnp.float32)
         # Before t = 0 the line ran the steady warm-up, not the trace: count it at its rate.

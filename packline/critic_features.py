@@ -10,14 +10,16 @@ observation): then it also reads the hidden line (:func:`state_features`), never
 the future. Features, float32 [feature_count(cfg)], roughly in [-1, 1] or small counts:
 
 - every box in the machine, oldest first: present, position from infeed to
-  checkout, bottom and top layer placed or reserved / slots, pattern (B x 5);
-- unassigned products on the product belt in 0.5 m bins from detection to
-  product checkout, and per robot: holding a product, bookings queued (13 + 8);
+  checkout, each layer placed or reserved / slots (bottom first), pattern
+  (B x (3 + L): B x 5 on the reference);
+- unassigned products on the product belt in 13 bins from detection to product
+  checkout (0.5 m on the reference), and per robot: holding a product, bookings
+  queued (13 + 2R);
 - the box-belt commands in flight, executing at k .. k + max_delay_steps (the
   newest is the one chosen at k - 1; later steps repeat it, as the machine plans);
 - per lane and second for the next FUTURE_S seconds: the scenario's rate
   (products/min, normalised) and whether the lane is stopped; the products held
-  back by a stoppage (2 x FUTURE_S x 2 + 2). Zero when replaying a trace, or a
+  back by a stoppage per lane (n_lanes x FUTURE_S x 2 + n_lanes). Zero when replaying a trace, or a
   window of a recording in training (their future is not the generator's).
 """
 
@@ -29,21 +31,26 @@ import jax.numpy as jnp
 from packline import delays
 from packline import scenarios as sc
 from packline.belts import box_x, product_x
-from packline.config import N_ROBOTS, EnvConfig, EnvParams
+from packline.config import EnvConfig, EnvParams
 
 FUTURE_S = 20  # seconds of coming inflow
 PRODUCT_BINS = 13  # 0.5 m bins over the product belt
-BOX_FEATURES = 5
+
+
+def box_features(cfg: EnvConfig) -> int:
+    """Features per box: present, position, each layer's fill, pattern (5 on the reference)."""
+    return 3 + cfg.n_layers
 
 
 def state_feature_count(cfg: EnvConfig) -> int:
     """Length of :func:`state_features`: the line's hidden state, no future."""
-    return cfg.box_capacity * BOX_FEATURES + PRODUCT_BINS + 2 * N_ROBOTS + cfg.max_delay_steps + 1
+    robots = 2 * cfg.n_robots
+    return cfg.box_capacity * box_features(cfg) + PRODUCT_BINS + robots + cfg.max_delay_steps + 1
 
 
 def feature_count(cfg: EnvConfig) -> int:
     """Length of :func:`features` for a line of static config ``cfg``."""
-    return state_feature_count(cfg) + 4 * FUTURE_S + 2
+    return state_feature_count(cfg) + (2 * FUTURE_S + 1) * cfg.n_lanes
 
 
 def _boxes(boxes, travel, params: EnvParams) -> jnp.ndarray:
@@ -54,8 +61,9 @@ def _boxes(boxes, travel, params: EnvParams) -> jnp.ndarray:
     on = boxes.active[order]
     x = (box_x(boxes.index[order], travel, params) - params.box_infeed_x) / span
     done = (boxes.placed + boxes.reserved)[order].astype(jnp.float32) / slots
-    pattern = jnp.mod(boxes.index[order], 2).astype(jnp.float32)
-    rows = jnp.stack([on, x, done[:, 0], done[:, 1], pattern], axis=1)
+    pattern = jnp.mod(boxes.index[order], params.cfg.n_patterns).astype(jnp.float32)
+    layers = [done[:, lay] for lay in range(done.shape[1])]
+    rows = jnp.stack([on, x, *layers, pattern], axis=1)
     return jnp.where(on[:, None], rows, 0.0).reshape(-1)
 
 
@@ -78,7 +86,7 @@ def _commands(commands, step, delay_steps, params: EnvParams) -> jnp.ndarray:
 def _future_inflow(inflow: sc.InflowState, tick, params: EnvParams) -> jnp.ndarray:
     dt = params.cfg.dt
     t = tick.astype(jnp.float32) * dt + jnp.arange(FUTURE_S, dtype=jnp.float32) + 0.5
-    rates = jax.vmap(lambda s: sc.rate_at(inflow, s, params), out_axes=1)(t)  # [2, S]
+    rates = jax.vmap(lambda s: sc.rate_at(inflow, s, params), out_axes=1)(t)  # [n_lanes, S]
     rate = rates * 60.0 / params.inflow_hi * 2.0 - 1.0
     ticks = jnp.round(t / dt).astype(jnp.int32)
     stopped = jnp.any(

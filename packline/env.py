@@ -21,7 +21,7 @@ from packline import observation as ob
 from packline import products as pr
 from packline import robots as rbt
 from packline import scenarios as sc
-from packline.config import N_FEATURES, EnvParams, make_params, matched_speed
+from packline.config import EnvParams, make_params, matched_speed
 from packline.reward import reward as penalty
 from packline.scheduler import plan
 from packline.timing import Ticks, ticks
@@ -46,19 +46,19 @@ class EnvState:
     robots: rbt.Robots
     boxes: bx.Boxes
     inflow: sc.InflowState
-    buckets: jnp.ndarray  # int32 [W, 2] detections per lane in each of the last W steps
-    counts: jnp.ndarray  # int32 [W, 2] infeed-counter passes per lane, the last W steps
-    history: jnp.ndarray  # float32 [H, 10] observation frames, oldest first
+    buckets: jnp.ndarray  # int32 [W, n_lanes] detections per lane in each of the last W steps
+    counts: jnp.ndarray  # int32 [W, n_lanes] infeed-counter passes per lane, the last W steps
+    history: jnp.ndarray  # float32 [H, F] observation frames (F = 8 + n_lanes), oldest first
     counters: mt.Counters
 
 
 def obs_dim(params: EnvParams) -> int:
     """Length of the flat observation."""
-    return params.cfg.history * N_FEATURES
+    return params.cfg.history * params.cfg.n_features
 
 
 def observe(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """Flat observation float32 [history * 10], oldest frame first."""
+    """Flat observation float32 [history * F], oldest frame first (F = 8 + n_lanes)."""
     return state.history.reshape(-1)
 
 
@@ -127,11 +127,11 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) ->
     Returns:
         float32 [...] action in [-1, 1].
     """
-    history = params.cfg.history
+    history, n_feat, n_lanes = params.cfg.history, params.cfg.n_features, params.cfg.n_lanes
     if not 1 <= frames <= history:
         raise ValueError(f"prior frames must be in [1, history={history}], got {frames}")
-    framed = obs[..., : history * N_FEATURES].reshape(obs.shape[:-1] + (history, N_FEATURES))
-    features = jnp.mean(framed[..., history - frames :, 2:4], axis=-2)  # one frame: itself
+    framed = obs[..., : history * n_feat].reshape(obs.shape[:-1] + (history, n_feat))
+    features = jnp.mean(framed[..., history - frames :, 2 : 2 + n_lanes], axis=-2)
     rate = (features + 1.0) * 0.5 * params.inflow_hi  # per min
     return clipped_action_of_speed(matched_speed(jnp.sum(rate, axis=-1) / 60.0, params), params)
 
@@ -141,7 +141,8 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     pool, rb, boxes, inflow, c, arrived, passed = carry
     tick = step_tick + i
     travel = table[i]
-    warm = jnp.arange(2) == (tick < 0).astype(jnp.int32)
+    n_lanes = params.cfg.n_lanes
+    warm = jnp.arange(2) == (tick < 0).astype(jnp.int32)  # the tag of what enters now
     boxes, out, box_over = bx.checkout_and_infeed(boxes, travel, tick, params)
     entered = (boxes.next_index > carry[2].next_index).astype(jnp.int32)
     inflow, counted, arrive = sc.arrivals(inflow, tick, tk.lead, params)
@@ -152,14 +153,14 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
     pool, p_over = pr.insert(
         pool,
         jnp.concatenate([arrive, back]),
-        jnp.concatenate([jnp.full((2,), tick), b_det]),
-        jnp.concatenate([jnp.arange(2, dtype=jnp.int32), b_lane]),
-        jnp.concatenate([jnp.full((2,), tick < 0), b_warm]),
+        jnp.concatenate([jnp.full((n_lanes,), tick), b_det]),
+        jnp.concatenate([jnp.arange(n_lanes, dtype=jnp.int32), b_lane]),
+        jnp.concatenate([jnp.full((n_lanes,), tick < 0), b_warm]),
     )
     pool, lost = pr.checkout(pool, tick, tk)
     pool, rb, boxes = plan(pool, rb, boxes, table, i, tick, inflow.seed, params, tk)
     c = c.replace(
-        counted=c.counted + mt.by_tag(counted, jnp.full((2,), tick + tk.lead < 0)),
+        counted=c.counted + mt.by_tag(counted, jnp.full((n_lanes,), tick + tk.lead < 0)),
         detected=c.detected + warm * n_new,
         packed=c.packed + packed,
         lost_unpicked=c.lost_unpicked + lost,
@@ -179,17 +180,18 @@ def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
 
 
 def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks):
-    """The ticks of one control step: (state, detections int32 [T, 2] per tick and lane)."""
+    """The ticks of one control step: (state, detections int32 [T, n_lanes])."""
     n = params.cfg.ticks_per_step
     step_tick = state.step * n
+    lanes = params.cfg.n_lanes
     carry = (
         state.products,
         state.robots,
         state.boxes,
         state.inflow,
         state.counters,
-        jnp.zeros((2,), jnp.int32),
-        jnp.zeros((2,), jnp.int32),
+        jnp.zeros((lanes,), jnp.int32),
+        jnp.zeros((lanes,), jnp.int32),
     )
     carry, detections = jax.lax.scan(
         lambda cr, i: _tick(cr, i, table, step_tick, params, tk), carry, jnp.arange(n)
@@ -212,7 +214,7 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
     Returns:
         (state, table, log): the state at k + 1 (observation history included), the
         committed travel table used (float32 [S*T+1] from instant k), and what the
-        step did: ``detections`` int32 [T, 2] (the vision's, per tick and lane),
+        step did: ``detections`` int32 [T, n_lanes] (the vision's, per tick and lane),
         ``executing`` float32 [] (the command executing in [k, k + 1)) and ``speed``
         float32 [] (the executed speed at k).
     """
@@ -253,7 +255,7 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
 
 
 def inflow_buckets(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """What the agent's inflow features count, int32 [W, 2] per step and lane.
+    """What the agent's inflow features count, int32 [W, n_lanes] per step and lane.
 
     The infeed counter's passes (``cfg.inflow_source == "counter"``, the spec) or the
     vision's detections (``"vision"``, the paper's literal features).
@@ -324,14 +326,14 @@ def _reset(key: jax.Array, params: EnvParams, log_rows: int):
         v_prev=v0,
         commands=delays.init(cfg.max_delay_steps + 4, v0),
         products=pr.init(cfg.product_capacity),
-        robots=rbt.init(cfg.queue_capacity),
-        boxes=bx.init(cfg.box_capacity),
+        robots=rbt.init(cfg.queue_capacity, cfg.n_robots),
+        boxes=bx.init(cfg.box_capacity, cfg.n_layers),
         inflow=inflow,
-        buckets=jnp.zeros((cfg.inflow_steps, 2), jnp.int32),
+        buckets=jnp.zeros((cfg.inflow_steps, cfg.n_lanes), jnp.int32),
         counts=ifd.window_counts(
             inflow.infeed, first_tick, tk.lead, cfg.ticks_per_step, cfg.inflow_steps
         ),
-        history=jnp.zeros((cfg.history, N_FEATURES), jnp.float32),
+        history=jnp.zeros((cfg.history, cfg.n_features), jnp.float32),
         counters=mt.init().replace(counted=counted, infeed_overflow=inflow.infeed.dropped),
     )
     if not cfg.warmup_array:  # the static loop the shipped policies trained with
@@ -390,7 +392,7 @@ def step(state: EnvState, action, params: EnvParams):
         packed_products=jnp.sum(c.packed - before.packed),
         performance_pct=mt.summary(c)["performance_pct"],
         episode_step=state.step,
-        detections=log["detections"],  # int32 [T, 2]: the vision's, per tick and lane
+        detections=log["detections"],  # int32 [T, n_lanes]: the vision's, per tick and lane
         executing_speed=log["executing"],  # float32 []: the command executing in [k, k+1)
     )
     return state, observe(state, params), r, jnp.bool_(False), truncated, info

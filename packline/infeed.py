@@ -31,20 +31,21 @@ from packline.metrics import by_tag
 class Infeed:
     """Products between the infeed counter and the vision, per lane (frozen)."""
 
-    det: jnp.ndarray  # int32 [2, Q] detection ticks, a ring per lane (slot: pushed mod Q)
-    pushed: jnp.ndarray  # int32 [2] products stored so far per lane (tail: pushed mod Q)
-    popped: jnp.ndarray  # int32 [2] products detected so far per lane (head: popped mod Q)
+    det: jnp.ndarray  # int32 [n_lanes, Q] detection ticks, a ring per lane (slot: pushed mod Q)
+    pushed: jnp.ndarray  # int32 [n_lanes] products stored so far per lane (tail: pushed mod Q)
+    popped: jnp.ndarray  # int32 [n_lanes] products detected so far per lane (head: popped mod Q)
     dropped: jnp.ndarray  # int32 [2] by tag: counted but dropped, the ring being full
 
 
-def init(capacity: int) -> Infeed:
-    """An empty infeed of ``capacity`` slots per lane."""
-    z2 = jnp.zeros((2,), jnp.int32)
-    return Infeed(det=jnp.zeros((2, capacity), jnp.int32), pushed=z2, popped=z2, dropped=z2)
+def init(capacity: int, n_lanes: int) -> Infeed:
+    """An empty infeed of ``capacity`` slots for each of ``n_lanes`` lanes."""
+    zl = jnp.zeros((n_lanes,), jnp.int32)
+    z2 = jnp.zeros((2,), jnp.int32)  # by tag
+    return Infeed(det=jnp.zeros((n_lanes, capacity), jnp.int32), pushed=zl, popped=zl, dropped=z2)
 
 
 def size(q: Infeed) -> jnp.ndarray:
-    """Products on the infeed per lane, int32 [2]."""
+    """Products on the infeed per lane, int32 [n_lanes]."""
     return q.pushed - q.popped
 
 
@@ -53,12 +54,12 @@ def push(q: Infeed, put, det) -> tuple[Infeed, jnp.ndarray]:
 
     Args:
         q: the infeed.
-        put: bool [2] a product of lane 0, lane 1 passes the counter now.
-        det: int32 [] (or [2]) its detection tick, counter tick + lead.
+        put: bool [n_lanes] a product of each lane passes the counter now.
+        det: int32 [] (or [n_lanes]) its detection tick, counter tick + lead.
 
     Returns:
         (q, dropped): the infeed with the products stored at each lane's tail, and
-        bool [2] products dropped because their lane's ring was full (counted in
+        bool [n_lanes] products dropped because their lane's ring was full (counted in
         ``q.dropped``, never stored, never detected).
     """
     cap = q.det.shape[1]
@@ -66,7 +67,7 @@ def push(q: Infeed, put, det) -> tuple[Infeed, jnp.ndarray]:
     store = put & ~full
     dropped = put & full
     slot = jnp.where(store, jnp.mod(q.pushed, cap), cap)  # out of range: no write
-    det = jnp.broadcast_to(jnp.asarray(det, jnp.int32), (2,))
+    det = jnp.broadcast_to(jnp.asarray(det, jnp.int32), put.shape)
     # each lane's ring slot by a select, not a scatter (as products.insert; packline.xla_options)
     ring = jnp.where(jnp.arange(cap)[None, :] == slot[:, None], det[:, None], q.det)
     new = q.replace(
@@ -78,7 +79,7 @@ def push(q: Infeed, put, det) -> tuple[Infeed, jnp.ndarray]:
 
 
 def head(q: Infeed) -> jnp.ndarray:
-    """Detection tick of the oldest product of each lane, int32 [2] (stale if empty)."""
+    """Detection tick of the oldest product of each lane, int32 [n_lanes] (stale if empty)."""
     cap = q.det.shape[1]
     return jnp.take_along_axis(q.det, jnp.mod(q.popped, cap)[:, None], axis=1)[:, 0]
 
@@ -91,8 +92,8 @@ def pop_due(q: Infeed, tick) -> tuple[Infeed, jnp.ndarray]:
         tick: int32 [] the current tick.
 
     Returns:
-        (q, arrive): the infeed without them, and bool [2] products the vision
-        detects now (lane 0, lane 1).
+        (q, arrive): the infeed without them, and bool [n_lanes] products the
+        vision detects now.
     """
     arrive = (size(q) > 0) & (head(q) <= tick)
     return q.replace(popped=q.popped + arrive), arrive
@@ -109,7 +110,7 @@ def fill(q: Infeed, src, emit, first_tick, lead):
     Args:
         q: an empty infeed.
         src: the source's state (any pytree).
-        emit: ``emit(src, g) -> (src, bool [2])``, the products detected at
+        emit: ``emit(src, g) -> (src, bool [n_lanes])``, the products detected at
             generator tick ``g`` (int32 []).
         first_tick: int32 [] the warm-up's first tick.
         lead: int32 [] the counter's lead over the vision, ticks.
@@ -124,13 +125,13 @@ def fill(q: Infeed, src, emit, first_tick, lead):
         g = first_tick + i
         s, put = emit(s, g)
         qq, _ = push(qq, put, g)
-        return qq, s, n + by_tag(put, jnp.full((2,), g < 0))
+        return qq, s, n + by_tag(put, jnp.full(put.shape, g < 0))
 
     return jax.lax.fori_loop(0, lead, body, (q, src, jnp.zeros((2,), jnp.int32)))
 
 
 def live(q: Infeed) -> jnp.ndarray:
-    """Which ring slots hold a product on the infeed, bool [2, Q]."""
+    """Which ring slots hold a product on the infeed, bool [n_lanes, Q]."""
     cap = q.det.shape[1]
     rank = jnp.mod(jnp.arange(cap)[None, :] - q.popped[:, None], cap)
     return rank < size(q)[:, None]
@@ -142,7 +143,7 @@ def on_infeed(q: Infeed) -> jnp.ndarray:
 
 
 def window_counts(q: Infeed, first_tick, lead, ticks_per_step: int, steps: int):
-    """The counter's passes per control step before ``first_tick``, int32 [W, 2].
+    """The counter's passes per control step before ``first_tick``, int32 [W, n_lanes].
 
     A product on the infeed at ``first_tick`` passed the counter at its detection
     tick - ``lead``. Counted into the ``steps`` control steps before ``first_tick``
@@ -158,10 +159,10 @@ def window_counts(q: Infeed, first_tick, lead, ticks_per_step: int, steps: int):
         steps: W, the control steps of the window.
 
     Returns:
-        int32 [W, 2]: row ``W - 1`` is the step just before ``first_tick``.
+        int32 [W, n_lanes]: row ``W - 1`` is the step just before ``first_tick``.
     """
-    passed = q.det - lead - first_tick  # int32 [2, Q], < 0 for every live product
+    passed = q.det - lead - first_tick  # int32 [n_lanes, Q], < 0 for every live product
     row = jnp.floor_divide(passed, ticks_per_step) + steps
     inside = live(q) & (row >= 0) & (row < steps)
-    hit = inside[None] & (row[None] == jnp.arange(steps)[:, None, None])  # [W, 2, Q]
+    hit = inside[None] & (row[None] == jnp.arange(steps)[:, None, None])  # [W, n_lanes, Q]
     return jnp.sum(hit, axis=2).astype(jnp.int32)

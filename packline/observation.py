@@ -1,7 +1,7 @@
-"""The agent's observation: seven features, three presence flags, and history.
+"""The agent's observation: 5 + n_lanes features, three presence flags, and history.
 
 Features, each mapped to [-1, 1] by 2 (x - lo) / (hi - lo) - 1: current and previous
-box belt speed, inflow of lane 0 and lane 1 over the last 10 s (products/min) at the
+box belt speed, inflow of each lane over the last 10 s (products/min) at the
 infeed counter (8 s upstream of the vision, so the count at k is the vision's
 detections in [k - 2, k + 8); ``EnvConfig.inflow_source = "vision"`` counts at
 detection instead, the paper's literal features), distance to box checkout of the
@@ -60,12 +60,15 @@ def _product_features(pool, tick, params: EnvParams):
 
 
 def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvParams):
-    """One observation frame, float32 [10].
+    """One observation frame, float32 [cfg.n_features] (10 on the reference).
+
+    Order: current and previous speed, one inflow feature per lane (lane 0 first),
+    the empty box's and the two products' distances, then their three flags.
 
     Args:
         speeds: float32 [2, 2] (matched, plain) x (current, previous) speed.
-        inflow_counts: int32 [2] products per lane over the inflow window, at the
-            counter or the vision (``cfg.inflow_source``).
+        inflow_counts: int32 [n_lanes] products per lane over the inflow window, at
+            the counter or the vision (``cfg.inflow_source``).
         pool, boxes: products and boxes at the control instant.
         table: committed travel table; ``offset`` its index for the instant.
         tick: int32 [] tick of the control instant.
@@ -80,11 +83,10 @@ def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvPa
     rate = _norm(rate, 0.0, params.inflow_hi)
     box_v, box_f = _box_feature(boxes, travel, params)
     (p1, f1), (p2, f2) = _product_features(pool, tick + ahead_ticks, params)
-    return jnp.stack([v[0], v[1], rate[0], rate[1], box_v, p1, p2, box_f, f1, f2]).astype(
-        jnp.float32
-    )
+    rates = [rate[lane] for lane in range(rate.shape[0])]
+    return jnp.stack([v[0], v[1], *rates, box_v, p1, p2, box_f, f1, f2]).astype(jnp.float32)
 
 
 def push(history: jnp.ndarray, new_frame: jnp.ndarray) -> jnp.ndarray:
-    """Append a frame to the history (float32 [H, 10], oldest first)."""
+    """Append a frame to the history (float32 [H, F], oldest first)."""
     return jnp.concatenate([history[1:], new_frame[None]], axis=0)

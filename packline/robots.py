@@ -1,4 +1,4 @@
-"""The four delta robots: booked cycles, picks, places, holds and re-plans.
+"""The delta robots (four on the reference line): booked cycles, picks, places, holds and re-plans.
 
 Each robot keeps a FIFO queue of booked cycles (pick instant, place instant, box),
 filled by the scheduler in time order. At its pick instant a booked product moves to
@@ -18,7 +18,7 @@ from flax import struct
 
 from packline import boxes as bx
 from packline.belts import box_x, travel_at
-from packline.config import N_ROBOTS, EnvParams
+from packline.config import EnvParams
 from packline.gates import GATE_MAX_BATCH, when_any
 from packline.metrics import by_tag
 from packline.timing import Ticks
@@ -31,37 +31,38 @@ PLACE_TOL = 1e-4  # m: float tolerance of the executed place-window check
 class Robots:
     """Robot bookings and hands."""
 
-    free: jnp.ndarray  # int32 [4] tick at which the last booked cycle ends
-    cycles: jnp.ndarray  # int32 [4] cycles booked so far (jitter counter)
-    q_pick: jnp.ndarray  # int32 [4, Q] booked pick instants
-    q_place: jnp.ndarray  # int32 [4, Q] booked place instants (cycle end)
-    q_box: jnp.ndarray  # int32 [4, Q] booked box numbers
-    q_warm: jnp.ndarray  # bool [4, Q] booked product came in the warm-up
-    q_det: jnp.ndarray  # int32 [4, Q] booked product's detection tick
-    q_lane: jnp.ndarray  # int32 [4, Q] booked product's lane
-    q_made: jnp.ndarray  # int32 [4, Q] tick the booking was planned
-    q_head: jnp.ndarray  # int32 [4] next booking to execute
-    q_tail: jnp.ndarray  # int32 [4] bookings made
-    hand: jnp.ndarray  # bool [4] holding a product
-    hand_place: jnp.ndarray  # int32 [4] place instant of the held product
-    hand_box: jnp.ndarray  # int32 [4] its box number
-    hand_warm: jnp.ndarray  # bool [4]
-    hand_deadline: jnp.ndarray  # int32 [4] last instant it may be held to
-    hand_made: jnp.ndarray  # int32 [4] tick its current place was planned
-    pending: jnp.ndarray  # bool [4] invalidated place waiting for its re-plan
+    free: jnp.ndarray  # int32 [R] tick at which the last booked cycle ends
+    cycles: jnp.ndarray  # int32 [R] cycles booked so far (jitter counter)
+    q_pick: jnp.ndarray  # int32 [R, Q] booked pick instants
+    q_place: jnp.ndarray  # int32 [R, Q] booked place instants (cycle end)
+    q_box: jnp.ndarray  # int32 [R, Q] booked box numbers
+    q_warm: jnp.ndarray  # bool [R, Q] booked product came in the warm-up
+    q_det: jnp.ndarray  # int32 [R, Q] booked product's detection tick
+    q_lane: jnp.ndarray  # int32 [R, Q] booked product's lane
+    q_made: jnp.ndarray  # int32 [R, Q] tick the booking was planned
+    q_head: jnp.ndarray  # int32 [R] next booking to execute
+    q_tail: jnp.ndarray  # int32 [R] bookings made
+    hand: jnp.ndarray  # bool [R] holding a product
+    hand_place: jnp.ndarray  # int32 [R] place instant of the held product
+    hand_box: jnp.ndarray  # int32 [R] its box number
+    hand_warm: jnp.ndarray  # bool [R]
+    hand_deadline: jnp.ndarray  # int32 [R] last instant it may be held to
+    hand_made: jnp.ndarray  # int32 [R] tick its current place was planned
+    pending: jnp.ndarray  # bool [R] invalidated place waiting for its re-plan
 
 
-def init(queue: int) -> Robots:
-    zq = jnp.zeros((N_ROBOTS, queue), jnp.int32)
-    z = jnp.zeros((N_ROBOTS,), jnp.int32)
-    f = jnp.zeros((N_ROBOTS,), bool)
+def init(queue: int, n_robots: int) -> Robots:
+    """``n_robots`` idle robots, each with room for ``queue`` booked cycles."""
+    zq = jnp.zeros((n_robots, queue), jnp.int32)
+    z = jnp.zeros((n_robots,), jnp.int32)
+    f = jnp.zeros((n_robots,), bool)
     return Robots(
-        free=jnp.full((N_ROBOTS,), -FAR, jnp.int32),
+        free=jnp.full((n_robots,), -FAR, jnp.int32),
         cycles=z,
         q_pick=zq,
         q_place=zq,
         q_box=zq,
-        q_warm=jnp.zeros((N_ROBOTS, queue), bool),
+        q_warm=jnp.zeros((n_robots, queue), bool),
         q_det=zq,
         q_lane=zq,
         q_made=zq,
@@ -78,7 +79,7 @@ def init(queue: int) -> Robots:
 
 
 def window(params: EnvParams):
-    """Place windows of the four robots, float32 [4] each (lo, hi)."""
+    """Place windows of the robots, float32 [R] each (lo, hi)."""
     return params.robot_x - params.place_half, params.robot_x + params.place_half
 
 
@@ -88,10 +89,10 @@ def book(rb: Robots, r, ok, pick, place, box, warm, det, lane, made) -> Robots:
     The queue fields are written in place at the robot's tail slot (a scatter of
     one element; an update with ``ok`` False is dropped), not rewritten whole.
     """
-    q = rb.q_pick.shape[1]
-    onehot = (jnp.arange(N_ROBOTS) == r) & ok
-    row = jnp.where(ok, r, N_ROBOTS)  # out of range: dropped
-    col = jnp.mod(rb.q_tail[jnp.minimum(r, N_ROBOTS - 1)], q)
+    n, q = rb.q_pick.shape
+    onehot = (jnp.arange(n) == r) & ok
+    row = jnp.where(ok, r, n)  # out of range: dropped
+    col = jnp.mod(rb.q_tail[jnp.minimum(r, n - 1)], q)
 
     def put(field, value):
         return field.at[row, col].set(value, mode="drop")
@@ -111,13 +112,13 @@ def book(rb: Robots, r, ok, pick, place, box, warm, det, lane, made) -> Robots:
 
 
 def _head(rb: Robots, field):
-    """Each robot's entry of ``field`` (int/bool [4, Q]) at its queue head, [4]."""
+    """Each robot's entry of ``field`` (int/bool [R, Q]) at its queue head, [R]."""
     q = field.shape[1]
     return jnp.take_along_axis(field, jnp.mod(rb.q_head, q)[:, None], axis=1)[:, 0]
 
 
 def _pick_due(rb: Robots, tick) -> jnp.ndarray:
-    """Robots with a booked pick at ``tick``, bool [4]."""
+    """Robots with a booked pick at ``tick``, bool [R]."""
     return (rb.q_tail > rb.q_head) & (_head(rb, rb.q_pick) == tick)
 
 
@@ -130,12 +131,12 @@ def picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     ticks with no pick due.
 
     Returns:
-        (robots, boxes, bounced): bounced has bool [4] and the products' detection
-        ticks, lanes and tags (int32 [4], int32 [4], bool [4]).
+        (robots, boxes, bounced): bounced has bool [R] and the products' detection
+        ticks, lanes and tags (int32 [R], int32 [R], bool [R]).
     """
 
     def idle(rb, boxes, *_):
-        none = jnp.zeros((N_ROBOTS,), bool)
+        none = jnp.zeros(rb.hand.shape, bool)
         return rb, boxes, (none, _head(rb, rb.q_det), _head(rb, rb.q_lane), _head(rb, rb.q_warm))
 
     due = jnp.any(_pick_due(rb, tick))
@@ -149,7 +150,7 @@ def _picks(rb: Robots, boxes: bx.Boxes, tick, params: EnvParams, tk: Ticks):
     take = due & ~rb.hand
     box = _head(rb, rb.q_box)
     hit = bounce[:, None] & boxes.active[None, :] & (boxes.index[None, :] == box[:, None])
-    layers = params.robot_layer[:, None] == jnp.arange(2)[None, :]
+    layers = params.robot_layer[:, None] == jnp.arange(boxes.placed.shape[1])[None, :]
     sub = jnp.sum(hit[:, :, None] & layers[:, None, :], axis=0).astype(jnp.int32)
     boxes = boxes.replace(reserved=boxes.reserved - sub)
     warm = _head(rb, rb.q_warm)
@@ -195,13 +196,15 @@ def _places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Ti
     invalid = jnp.zeros((2,), jnp.int32)
     committed = jnp.zeros((2,), jnp.int32)
     hand, pending = rb.hand, rb.pending
-    for r in range(N_ROBOTS):
+    n = rb.hand.shape[0]
+    for r in range(n):
         layer = params.robot_layer[r]
         due = rb.hand[r] & ~rb.pending[r] & (rb.hand_place[r] == tick)
         hit = boxes.active & (boxes.index == rb.hand_box[r])
         x = box_x(rb.hand_box[r], travel, params)
         inside = (x >= lo[r] - PLACE_TOL) & (x <= hi[r] + PLACE_TOL)
-        bottom_full = jnp.sum(jnp.where(hit, boxes.placed[:, 0], 0)) >= params.slots_per_layer
+        below = bx.layer_col(boxes.placed, jnp.maximum(layer - 1, 0))  # the layer below's fill
+        bottom_full = jnp.sum(jnp.where(hit, below, 0)) >= params.slots_per_layer
         ok = due & jnp.any(hit) & inside & ((layer == 0) | bottom_full)
         bad = due & ~ok
         boxes = bx.place(boxes, hit & ok, layer)
@@ -211,7 +214,7 @@ def _places(rb: Robots, boxes: bx.Boxes, travel, tick, params: EnvParams, tk: Ti
         invalid = invalid + by_tag(bad, warm)
         in_horizon = rb.hand_place[r] <= rb.hand_made[r] + horizon
         committed = committed + by_tag(bad & in_horizon, warm)
-        me = jnp.arange(N_ROBOTS) == r
+        me = jnp.arange(n) == r
         hand = hand & ~(me & ok)
         pending = pending | (me & bad)
     return rb.replace(hand=hand, pending=pending), boxes, packed, invalid, committed
@@ -245,7 +248,7 @@ def _replan(rb: Robots, boxes: bx.Boxes, table, offset, tick, params: EnvParams,
     n = params.cfg.replan_candidates
     any_p = jnp.any(rb.pending)
     r = jnp.argmax(rb.pending)
-    onehot_r = (jnp.arange(N_ROBOTS) == r) & any_p
+    onehot_r = (jnp.arange(rb.hand.shape[0]) == r) & any_p
     limit = rb.hand_deadline[r]
     step = jnp.maximum((tk.hold + n - 1) // n, 1)
     m = jnp.arange(1, n + 1, dtype=jnp.int32) * step

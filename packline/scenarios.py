@@ -6,7 +6,8 @@ one-lane gaps (up to 2 s, the products missing, no catch-up): the judged traces'
 kind. Options with their own rates, all off by default (the judged kind):
 
 * stoppages (``stop_prob`` per slot, 2 s to ``stop_max_s`` long) of one lane, or of
-  both (``both_stop_prob``: lane 1 stops as long, up to 5 s apart), each followed by
+  every lane (``both_stop_prob``: the other lanes stop as long as lane 0, up to 5 s
+  apart; on the two-lane reference, both), each followed by
   a catch-up surge that releases the products held back at ``surge_lo``-``surge_hi``
   times the lane's rate until the backlog is cleared (the stop set's 1.2), or at the
   minimum headway (both 0, as before);
@@ -48,7 +49,8 @@ from packline.timing import to_ticks
 
 WARM_JITTER = 0.03  # relative interarrival jitter of the steady warm-up inflow
 BIG_TICK = 2**30  # a tick no run reaches: "never" in tick arrays
-BOTH_LAG_S = 5.0  # a both-lane stoppage's lane 1 starts up to this much before or after
+BOTH_LAG_S = 5.0  # an all-lane stoppage's other lanes start up to this much before or after
+_SURGE_STREAM = 150  # hash streams 150 + lane of the surge draws of lanes 2.. (0, 1: kind's)
 _KIND_STREAM = 50  # hash streams 50.. of the episode's kind (rng.uniform, counter 0)
 RAMP_FLOOR = 1e-3  # smallest ramp factor rate_at reports once a start-up's ramp is under way
 
@@ -58,21 +60,21 @@ class InflowState:
     """Inflow generator state and the episode's scenario draw."""
 
     seed: jnp.ndarray  # uint32 [] hash seed of this episode
-    next_tick: jnp.ndarray  # int32 [2] next arrival tick per lane (generated modes)
-    frac: jnp.ndarray  # float32 [2] fraction of a tick carried to the next gap (no bias)
-    count: jnp.ndarray  # int32 [2] products detected per lane since t = 0 (trace pointer)
-    warm_count: jnp.ndarray  # int32 [2] products detected in the warm-up
-    backlog: jnp.ndarray  # float32 [2] products held back by a stoppage, to catch up
-    rate: jnp.ndarray  # float32 [2] current randomised rate, products/s
-    base: jnp.ndarray  # float32 [2] base rate, products/s
-    spread: jnp.ndarray  # float32 [2] interarrival spread (0 steady .. 1 shifted exp.)
-    wave: jnp.ndarray  # float32 [2, 2, 3] (drift, oscillation) x (amp, period s, phase)
-    steps: jnp.ndarray  # float32 [2, 2, 2] (two steps) x (time s, relative size)
-    dips: jnp.ndarray  # float32 [2, E, 3] (centre s, width s, depth)
-    stop_start: jnp.ndarray  # int32 [2, 2E] gap / stoppage start tick (huge: inactive)
-    stop_end: jnp.ndarray  # int32 [2, 2E] gap / stoppage end tick
-    stop_catchup: jnp.ndarray  # bool [2, 2E] the slot is a stoppage (caught up), not a gap
-    warm_rate: jnp.ndarray  # float32 [2] steady warm-up rate, products/s
+    next_tick: jnp.ndarray  # int32 [n] next arrival tick per lane (generated modes)
+    frac: jnp.ndarray  # float32 [n] fraction of a tick carried to the next gap (no bias)
+    count: jnp.ndarray  # int32 [n] products detected per lane since t = 0 (trace pointer)
+    warm_count: jnp.ndarray  # int32 [n] products detected in the warm-up
+    backlog: jnp.ndarray  # float32 [n] products held back by a stoppage, to catch up
+    rate: jnp.ndarray  # float32 [n] current randomised rate, products/s
+    base: jnp.ndarray  # float32 [n] base rate, products/s
+    spread: jnp.ndarray  # float32 [n] interarrival spread (0 steady .. 1 shifted exp.)
+    wave: jnp.ndarray  # float32 [n, 2, 3] (drift, oscillation) x (amp, period s, phase)
+    steps: jnp.ndarray  # float32 [n, 2, 2] (two steps) x (time s, relative size)
+    dips: jnp.ndarray  # float32 [n, E, 3] (centre s, width s, depth)
+    stop_start: jnp.ndarray  # int32 [n, 2E] gap / stoppage start tick (huge: inactive)
+    stop_end: jnp.ndarray  # int32 [n, 2E] gap / stoppage end tick
+    stop_catchup: jnp.ndarray  # bool [n, 2E] the slot is a stoppage (caught up), not a gap
+    warm_rate: jnp.ndarray  # float32 [n] steady warm-up rate, products/s
     infeed: ifd.Infeed  # products between the counter and the vision (ring, Q per lane)
 
 
@@ -87,7 +89,7 @@ class EpisodeKind:
     startup: jnp.ndarray  # bool [] a start-up from an empty line
     ramp_s: jnp.ndarray  # float32 [] the start-up's ramp length, s
     belt_moving: jnp.ndarray  # bool [] a start-up's box belt runs at nominal speed
-    surge: jnp.ndarray  # float32 [2] catch-up rate / lane rate (0: minimum headway)
+    surge: jnp.ndarray  # float32 [n_lanes] catch-up rate / lane rate (0: minimum headway)
     use_rec: jnp.ndarray  # bool [] the episode replays a window of a recording
     rec: jnp.ndarray  # int32 [] which recording
     rec_start_s: jnp.ndarray  # int32 [] the window's start in the recording, s
@@ -106,7 +108,9 @@ def episode_kind(seed, params: EnvParams) -> EpisodeKind:
     u = rng.uniform(seed, _KIND_STREAM + jnp.arange(8), 0)
     startup = (u[0] < sp.startup_prob) & ~sp.use_trace & ~sp.steady
     ramp_s = sp.ramp_lo_s + u[1] * (sp.ramp_hi_s - sp.ramp_lo_s)
-    surge = sp.surge_lo + u[3:5] * (sp.surge_hi - sp.surge_lo)
+    lanes = jnp.arange(params.cfg.n_lanes)
+    streams = jnp.where(lanes < 2, _KIND_STREAM + 3 + lanes, _SURGE_STREAM + lanes)
+    surge = sp.surge_lo + rng.uniform(seed, streams, 0) * (sp.surge_hi - sp.surge_lo)
     n_rec = sp.rec_ticks.shape[0]
     episode = jnp.round(params.episode_s).astype(jnp.int32)
     if n_rec:
@@ -159,44 +163,44 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         A fresh :class:`InflowState` positioned at the start of the warm-up.
     """
     sp, cfg = params.scenario, params.cfg
-    e, horizon = cfg.scenario_events, params.episode_s
+    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
     ks = jax.random.split(key, 13)
-    on = jax.random.uniform(ks[0], (2, 3, e)) < sp.event_prob
+    on = jax.random.uniform(ks[0], (n, 3, e)) < sp.event_prob
     on = on & ~sp.steady
     wave = jnp.stack(
         [
             jnp.stack(
-                [_uniform(ks[1], (2,), 0, sp.drift_amp), _uniform(ks[2], (2,), 300, 1200)], -1
+                [_uniform(ks[1], (n,), 0, sp.drift_amp), _uniform(ks[2], (n,), 300, 1200)], -1
             ),
-            jnp.stack([_uniform(ks[3], (2,), 0, sp.osc_amp), _uniform(ks[4], (2,), 20, 120)], -1),
+            jnp.stack([_uniform(ks[3], (n,), 0, sp.osc_amp), _uniform(ks[4], (n,), 20, 120)], -1),
         ],
         1,
     )
-    wave = jnp.concatenate([wave, _uniform(ks[5], (2, 2, 1), 0, 2 * jnp.pi)], -1)
+    wave = jnp.concatenate([wave, _uniform(ks[5], (n, 2, 1), 0, 2 * jnp.pi)], -1)
     wave = wave * jnp.where(sp.steady, jnp.array([0.0, 1.0, 1.0]), 1.0)
     steps = jnp.stack(
-        [_uniform(ks[6], (2, 2), 0, horizon), _uniform(ks[7], (2, 2), -sp.step_amp, sp.step_amp)],
+        [_uniform(ks[6], (n, 2), 0, horizon), _uniform(ks[7], (n, 2), -sp.step_amp, sp.step_amp)],
         -1,
     ) * jnp.where(sp.steady, jnp.array([1.0, 0.0]), 1.0)
     dips = jnp.stack(
         [
-            _uniform(ks[8], (2, e), 0, horizon),
-            _uniform(ks[9], (2, e), 5, 30),
-            _uniform(ks[10], (2, e), 0.05, 1.0) * sp.dip_depth * on[:, 0],
+            _uniform(ks[8], (n, e), 0, horizon),
+            _uniform(ks[9], (n, e), 5, 30),
+            _uniform(ks[10], (n, e), 0.05, 1.0) * sp.dip_depth * on[:, 0],
         ],
         -1,
     )
     k_stop = jax.random.split(ks[11], 3)
     start, end, catchup = _interruptions(jax.random.fold_in(key, 11), on[:, 1], params)
-    base = _uniform(k_stop[2], (2,), sp.rate_lo, sp.rate_hi) / 60.0
-    spread = jax.random.uniform(ks[12], (2,), jnp.float32, sp.cv_lo, sp.cv_hi)
+    base = _uniform(k_stop[2], (n,), sp.rate_lo, sp.rate_hi) / 60.0
+    spread = jax.random.uniform(ks[12], (n,), jnp.float32, sp.cv_lo, sp.cv_hi)
     state = InflowState(
         seed=jax.random.bits(jax.random.fold_in(key, 7), (), jnp.uint32),
-        next_tick=jnp.full((2,), -BIG_TICK, jnp.int32),
-        frac=jnp.zeros((2,), jnp.float32),
-        count=jnp.zeros((2,), jnp.int32),
-        warm_count=jnp.zeros((2,), jnp.int32),
-        backlog=jnp.zeros((2,), jnp.float32),
+        next_tick=jnp.full((n,), -BIG_TICK, jnp.int32),
+        frac=jnp.zeros((n,), jnp.float32),
+        count=jnp.zeros((n,), jnp.int32),
+        warm_count=jnp.zeros((n,), jnp.int32),
+        backlog=jnp.zeros((n,), jnp.float32),
         rate=base,
         base=base,
         spread=spread,
@@ -207,7 +211,7 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         stop_end=end,
         stop_catchup=catchup,
         warm_rate=base,
-        infeed=ifd.init(cfg.infeed_capacity),
+        infeed=ifd.init(cfg.infeed_capacity, n),
     )
     first_minute = jnp.arange(60, dtype=jnp.float32) + 0.5
     warm = jnp.mean(jax.vmap(lambda t: rate_at(state, t, params))(first_minute), axis=0)
@@ -222,8 +226,8 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         warm = jnp.where(kind.use_rec, rec_warm, warm)
     # A start-up's first arrival: a uniform fraction of a mean gap into the ramp
     # (time-changed as every gap of the ramp, see _gap_ticks).
-    first_gap = rng.uniform(state.seed, _KIND_STREAM + 8 + jnp.arange(2), 0) / base
-    first_s = params.counter_lead_s + _ramped_gap(jnp.zeros((2,)), first_gap, kind.ramp_s)
+    first_gap = rng.uniform(state.seed, _KIND_STREAM + 8 + jnp.arange(n), 0) / base
+    first_s = params.counter_lead_s + _ramped_gap(jnp.zeros((n,)), first_gap, kind.ramp_s)
     next_tick = jnp.where(kind.startup, to_ticks(first_s, cfg.dt), state.next_tick)
     return state.replace(
         warm_rate=warm, rate=_rate(state, jnp.float32(0.0), params), next_tick=next_tick
@@ -235,40 +239,41 @@ def _interruptions(key, gap_on, params: EnvParams):
 
     Args:
         key: PRNG key of the interruptions.
-        gap_on: bool [2, E] which gap slots are active (``event_prob``).
+        gap_on: bool [n_lanes, E] which gap slots are active (``event_prob``).
         params: machine parameters (``gap_min_s``, ``gap_max_s``, ``stop_prob``,
             ``stop_max_s``, ``both_stop_prob`` of ``params.scenario``).
 
     Returns:
-        (start, end, catchup): int32 [2, 2E] ticks (inactive: huge) and bool [2, 2E],
-        the gap slots first.
+        (start, end, catchup): int32 [n_lanes, 2E] ticks (inactive: huge) and bool
+        [n_lanes, 2E], the gap slots first.
     """
     sp, cfg = params.scenario, params.cfg
-    e, horizon = cfg.scenario_events, params.episode_s
+    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
     k = jax.random.split(key, 5)
-    gap_start = _uniform(k[0], (2, e), 0, horizon)
-    gap_len = _uniform(k[1], (2, e), sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s))
+    gap_start = _uniform(k[0], (n, e), 0, horizon)
+    gap_len = _uniform(k[1], (n, e), sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s))
     gap_on = gap_on & (sp.gap_max_s > 0)
-    stop_start = _uniform(k[2], (2, e), 0, horizon)
-    stop_len = _uniform(k[3], (2, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0))
-    stop_on = (jax.random.uniform(k[4], (2, e)) < sp.stop_prob) & (sp.stop_max_s > 0)
+    stop_start = _uniform(k[2], (n, e), 0, horizon)
+    stop_len = _uniform(k[3], (n, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0))
+    stop_on = (jax.random.uniform(k[4], (n, e)) < sp.stop_prob) & (sp.stop_max_s > 0)
     stop_on = stop_on & ~sp.steady
-    # Both lanes: lane 1's slot j copies an active slot j of lane 0, up to BOTH_LAG_S apart.
+    # Every lane: the other lanes' slot j copies an active slot j of lane 0, up to
+    # BOTH_LAG_S apart (one lag for all of them; on two lanes, lane 1's).
     kb = jax.random.split(jax.random.fold_in(key, 5), 2)
     both = (jax.random.uniform(kb[0], (e,)) < sp.both_stop_prob) & stop_on[0]
     lag = _uniform(kb[1], (e,), -BOTH_LAG_S, BOTH_LAG_S)
-    stop_start = stop_start.at[1].set(jnp.where(both, stop_start[0] + lag, stop_start[1]))
-    stop_len = stop_len.at[1].set(jnp.where(both, stop_len[0], stop_len[1]))
-    stop_on = stop_on.at[1].set(stop_on[1] | both)
+    stop_start = stop_start.at[1:].set(jnp.where(both, stop_start[0] + lag, stop_start[1:]))
+    stop_len = stop_len.at[1:].set(jnp.where(both, stop_len[0], stop_len[1:]))
+    stop_on = stop_on.at[1:].set(stop_on[1:] | both)
     on = jnp.concatenate([gap_on, stop_on], axis=1)
     start = to_ticks(jnp.concatenate([gap_start, stop_start], axis=1), cfg.dt)
     end = start + to_ticks(jnp.concatenate([gap_len, stop_len], axis=1), cfg.dt)
-    catchup = jnp.concatenate([jnp.zeros((2, e), bool), jnp.ones((2, e), bool)], axis=1)
+    catchup = jnp.concatenate([jnp.zeros((n, e), bool), jnp.ones((n, e), bool)], axis=1)
     return jnp.where(on, start, BIG_TICK), jnp.where(on, end, BIG_TICK), catchup
 
 
 def rate_at(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
-    """Randomised rate of both lanes at ``t_s`` seconds (float32 [2], products/s).
+    """Randomised rate of every lane at ``t_s`` seconds (float32 [n_lanes], products/s).
 
     A start-up's ramp included (:func:`ramp_factor`; exactly the unramped rate
     otherwise).
@@ -278,7 +283,7 @@ def rate_at(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
 
 
 def _rate(state: InflowState, t_s, params: EnvParams) -> jnp.ndarray:
-    """The randomised rate before a start-up's ramp (float32 [2], products/s)."""
+    """The randomised rate before a start-up's ramp (float32 [n_lanes], products/s)."""
     amp, period, phase = state.wave[..., 0], state.wave[..., 1], state.wave[..., 2]
     rel = 1.0 + jnp.sum(amp * jnp.sin(2 * jnp.pi * t_s / period + phase), axis=-1)
     rel = rel + jnp.sum(jnp.where(t_s >= state.steps[..., 0], state.steps[..., 1], 0.0), axis=-1)
@@ -318,17 +323,17 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
     the minimum headway (jittered) or, with a surge rate, 1 / (surge x rate).
 
     Returns:
-        (ticks, frac, used): int32 [2] whole ticks, float32 [2] the fraction carried
-        to the next gap (so quantising to ticks adds no bias), float32 [2] backlog
-        caught up.
+        (ticks, frac, used): int32 [n_lanes] whole ticks, float32 [n_lanes] the
+        fraction carried to the next gap (so quantising to ticks adds no bias),
+        float32 [n_lanes] backlog caught up.
     """
     dt, h = params.cfg.dt, params.product_headway_s
     warm = tick < 0
     rate = jnp.where(warm, state.warm_rate, state.rate)
     counter = jnp.where(warm, state.warm_count, state.count + 1_000_000)
-    lanes = jnp.arange(2)
+    lanes = jnp.arange(state.rate.shape[0])
     u = rng.uniform(state.seed, lanes, counter)
-    z = rng.normal(state.seed, lanes + 4, counter)
+    z = rng.normal(state.seed, lanes + max(4, lanes.shape[0]), counter)
     mean = 1.0 / rate
     random_gap = mean + (mean - h) * state.spread * (-jnp.log(u) - 1.0)
     steady_jitter = jnp.where(warm, WARM_JITTER, params.scenario.cv_lo)
@@ -352,13 +357,13 @@ def _gap_ticks(state: InflowState, tick, params: EnvParams):
 def _next_gaps(arrive, state: InflowState, g, params: EnvParams):
     """:func:`_gap_ticks`, drawn only on ticks where a lane's generator emits.
 
-    The draws are read only where ``arrive`` (bool [2]), so on the other ticks they
+    The draws are read only where ``arrive`` (bool [n_lanes]), so on the other ticks they
     are skipped (:func:`packline.gates.when_any`) and zeros stand in, unread.
     """
 
     def unread(*_):
-        zero = jnp.zeros((2,), jnp.float32)
-        return jnp.zeros((2,), jnp.int32), zero, zero
+        zero = jnp.zeros(state.rate.shape, jnp.float32)
+        return jnp.zeros(state.rate.shape, jnp.int32), zero, zero
 
     args = (state, g, params)
     return when_any(jnp.any(arrive), _gap_ticks, unread, *args, max_batch=GATE_MAX_BATCH)
@@ -372,7 +377,7 @@ def _source(state: InflowState, g, params: EnvParams):
     window's start) or the randomised scenario (quiet before a start-up's ramp).
 
     Returns:
-        (state, emit): the advanced state and bool [2] (lane 0, lane 1).
+        (state, emit): the advanced state and bool [n_lanes].
     """
     sp, dt = params.scenario, params.cfg.dt
     kind = episode_kind(state.seed, params)
@@ -388,7 +393,7 @@ def _source(state: InflowState, g, params: EnvParams):
     trace_arrive = (head <= g) & (state.count < sp.trace_len)
     emit = jnp.where(warm | ~sp.use_trace, gen_arrive, trace_arrive)
     if sp.rec_ticks.shape[0]:
-        lanes = jnp.arange(2)
+        lanes = jnp.arange(params.cfg.n_lanes)
         ptr = sp.rec_first[kind.rec, lanes, kind.rec_start_s] + state.count
         at = jnp.minimum(ptr, sp.rec_ticks.shape[2] - 1)
         rec_head = sp.rec_ticks[kind.rec, lanes, at] - to_ticks(kind.rec_start_s, dt)
@@ -425,8 +430,8 @@ def arrivals(state: InflowState, tick, lead, params: EnvParams):
         params: machine parameters.
 
     Returns:
-        (state, counted, arrive): the advanced state, bool [2] products passing the
-        counter (detected at ``tick + lead``) and bool [2] products detected now.
+        (state, counted, arrive): the advanced state, bool [n_lanes] products passing
+        the counter (detected at ``tick + lead``) and bool [n_lanes] detected now.
     """
     g = tick + lead
     state, counted = _source(state, g, params)

@@ -23,18 +23,27 @@ class TraceTickError(ValueError):
     """A trace the tick cannot represent (two products of one lane in one tick)."""
 
 
-def trace_ticks(times_s: np.ndarray, lanes: np.ndarray, dt: float, name: str = "trace"):
+def trace_ticks(
+    times_s: np.ndarray, lanes: np.ndarray, dt: float, name: str = "trace", n_lanes: int = 2
+):
     """Detection ticks of each lane, checked for one product per lane per tick.
 
     Returns:
-        list of two int64 arrays of ticks (lane 0, lane 1).
+        list of ``n_lanes`` int64 arrays of ticks (lane 0 first).
 
     Raises:
         TraceTickError: naming the file and the two rows that share a tick.
+        ValueError: a lane outside 0 .. n_lanes - 1.
     """
+    lanes = np.asarray(lanes)
+    if lanes.size and (lanes.min() < 0 or lanes.max() >= n_lanes):
+        raise ValueError(
+            f"{name}: lane {int(lanes.max() if lanes.max() >= n_lanes else lanes.min())} "
+            f"is not a lane of this machine (0 .. {n_lanes - 1})"
+        )
     ticks = np.rint(np.asarray(times_s, np.float64) / dt).astype(np.int64)
     out = []
-    for lane in (0, 1):
+    for lane in range(n_lanes):
         rows = np.flatnonzero(lanes == lane)
         t = ticks[rows]
         same = np.flatnonzero(np.diff(t) <= 0)
@@ -69,16 +78,19 @@ def trace_scenario(
     Returns:
         (scenario, cfg).
     """
-    per_lane = trace_ticks(times_s, lanes, cfg.dt, name)
+    per_lane = trace_ticks(times_s, lanes, cfg.dt, name, cfg.n_lanes)
     longest = max(len(t) for t in per_lane)
     capacity = capacity or trace_capacity(longest)
     if capacity < longest:
         raise ValueError(f"{name}: {longest} products in one lane exceed capacity {capacity}")
-    padded = np.full((2, capacity), BIG_TICK, np.int32)
+    padded = np.full((cfg.n_lanes, capacity), BIG_TICK, np.int32)
     for lane, t in enumerate(per_lane):
         padded[lane, : len(t)] = t
     times = np.asarray(times_s, np.float64)
-    warm = [np.count_nonzero((np.asarray(lanes) == ln) & (times < 60.0)) / 60.0 for ln in (0, 1)]
+    warm = [
+        np.count_nonzero((np.asarray(lanes) == ln) & (times < 60.0)) / 60.0
+        for ln in range(cfg.n_lanes)
+    ]
     cfg = dataclasses.replace(cfg, trace_capacity=capacity)
     sc = default_scenario(cfg).replace(
         use_trace=jnp.bool_(True),

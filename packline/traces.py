@@ -33,7 +33,7 @@ import numpy as np
 
 TIME_COLUMN = "time_s"
 LANE_COLUMN = "lane"
-LANES = ("0", "1")
+LANES = ("0", "1")  # the reference machine's lanes (a machine of n lanes: "0" .. str(n - 1))
 
 _DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _SCENARIO = re.compile(r"[a-z]+_(\d+)")
@@ -95,7 +95,7 @@ class Trace:
         name: File stem, e.g. ``"scenario_1"``.
         path: Path of the file the trace was read from.
         times_s: float64 ``[N]`` detection times in seconds, sorted.
-        lanes: int32 ``[N]`` lane of each detection, 0 or 1.
+        lanes: int32 ``[N]`` lane of each detection, 0 .. n_lanes - 1.
     """
 
     name: str
@@ -205,24 +205,30 @@ def _parse_time(path: str | os.PathLike, text: str, line: int, previous: float) 
     return value + 0.0  # normalises -0.0 to 0.0
 
 
-def _parse_lane(path: str | os.PathLike, text: str, line: int) -> int:
-    """Parses a lane, which must be written exactly as ``0`` or ``1``."""
+def _lane_names(n_lanes: int) -> str:
+    return "0 or 1" if n_lanes == 2 else ("0" if n_lanes == 1 else f"0 .. {n_lanes - 1}")
+
+
+def _parse_lane(path: str | os.PathLike, text: str, line: int, n_lanes: int = 2) -> int:
+    """Parses a lane, which must be written exactly as an integer 0 .. n_lanes - 1."""
     text = text.strip()
-    if text in LANES:
+    if text in tuple(str(i) for i in range(n_lanes)):
         return int(text)
     value = _parse_float(path, text, line, LANE_COLUMN)
-    if value in (0.0, 1.0):
-        reason = f"lane must be written as the integer 0 or 1, got {text!r}"
+    names = _lane_names(n_lanes)
+    if value.is_integer() and 0 <= value < n_lanes:
+        reason = f"lane must be written as the integer {names}, got {text!r}"
     else:
-        reason = f"lane must be 0 or 1, got {text!r}"
+        reason = f"lane must be {names}, got {text!r}"
     raise TraceError(path, reason, line=line, column=LANE_COLUMN)
 
 
-def load_trace(path: str | os.PathLike) -> Trace:
+def load_trace(path: str | os.PathLike, n_lanes: int = 2) -> Trace:
     """Reads and validates one trace CSV file.
 
     Args:
         path: The CSV file.
+        n_lanes: the machine's lanes (a row's lane must be 0 .. n_lanes - 1).
 
     Returns:
         The trace, named after the file stem.
@@ -245,21 +251,33 @@ def load_trace(path: str | os.PathLike) -> Trace:
             )
         previous = times[-1] if times else 0.0
         times.append(_parse_time(path, row[time_index], line, previous))
-        lanes.append(_parse_lane(path, row[lane_index], line))
+        lanes.append(_parse_lane(path, row[lane_index], line, n_lanes))
     if not times:
         raise TraceError(path, "no data rows after the header")
     name = pathlib.PurePath(os.fspath(path)).stem
     return Trace(name=name, path=os.fspath(path), times_s=np.array(times), lanes=np.array(lanes))
 
 
-def suite_trace_paths(suite: str = "validation") -> list[pathlib.Path]:
+def suite_folder(suite: str, machine: str = "reference"):
+    """The package-data folder of a machine's trace set.
+
+    The reference's sets are ``packline/data/<suite>/`` (recorded-style); another
+    shipped machine's are ``packline/data/machines/<machine>/<suite>/`` (made by
+    ``packline.tracegen --generator`` with seeds fixed before any training).
+    """
+    data = importlib.resources.files("packline") / "data"
+    return data / suite if machine == "reference" else data / "machines" / machine / suite
+
+
+def suite_trace_paths(suite: str = "validation", machine: str = "reference") -> list[pathlib.Path]:
     """Lists a packaged trace set, sorted by trace number.
 
     Args:
         suite: a key of :data:`SUITES` (``validation`` or ``stoppages``).
+        machine: whose set (a shipped machine's name; see :func:`suite_folder`).
 
     Returns:
-        Paths of ``packline/data/<suite>/<name>_<n>.csv``, by ascending ``n``.
+        Paths of ``<suite folder>/<name>_<n>.csv``, by ascending ``n``.
 
     Raises:
         ValueError: for an unknown suite.
@@ -267,7 +285,7 @@ def suite_trace_paths(suite: str = "validation") -> list[pathlib.Path]:
     """
     if suite not in SUITES:
         raise ValueError(f"unknown trace set {suite!r}: use one of {', '.join(SUITES)}")
-    folder = importlib.resources.files("packline") / "data" / suite
+    folder = suite_folder(suite, machine)
     found = []
     for entry in folder.iterdir() if folder.is_dir() else ():
         match = _SCENARIO.fullmatch(pathlib.PurePath(entry.name).stem)
@@ -276,13 +294,15 @@ def suite_trace_paths(suite: str = "validation") -> list[pathlib.Path]:
                 raise FileNotFoundError(f"{suite} trace {entry} is not on a file system")
             found.append((int(match.group(1)), entry))
     if not found:
-        raise FileNotFoundError(f"no {suite} traces in package data folder {folder}")
+        raise FileNotFoundError(f"no {suite} traces of machine {machine!r} in {folder}")
     return [entry for _, entry in sorted(found)]
 
 
-def load_suite(suite: str = "validation") -> list[Trace]:
-    """Loads a packaged trace set (see :func:`suite_trace_paths`)."""
-    return [load_trace(path) for path in suite_trace_paths(suite)]
+def load_suite(
+    suite: str = "validation", machine: str = "reference", n_lanes: int = 2
+) -> list[Trace]:
+    """Loads a packaged trace set (see :func:`suite_trace_paths`) of ``n_lanes`` lanes."""
+    return [load_trace(path, n_lanes) for path in suite_trace_paths(suite, machine)]
 
 
 def validation_trace_paths() -> list[pathlib.Path]:

@@ -34,7 +34,7 @@ from gymnasium import spaces
 
 from packline import env
 from packline import trace_scenario as ts
-from packline.config import N_FEATURES, EnvParams, matched_speed, validate
+from packline.config import EnvParams, matched_speed, validate
 
 __all__ = ["ENV_ID", "PacklineGymEnv", "observation_bounds"]
 
@@ -80,7 +80,7 @@ def _inflow_high(params: EnvParams) -> float:
     scen = params.scenario
     if bool(scen.use_trace):
         ticks = np.asarray(scen.trace_ticks)
-        for lane in (0, 1):
+        for lane in range(cfg.n_lanes):
             n = int(scen.trace_len[lane])
             most = max(most, _trace_max(ticks[lane, :n], window, params))
     rate = most * 60.0 / cfg.inflow_window_s
@@ -96,7 +96,8 @@ def _warm_speeds(params: EnvParams) -> tuple[float, float]:
         v = float(matched_speed(jnp.sum(scen.warm_rate), params))
         return v, v
     lo, hi = 0.05, 0.95 / float(params.product_headway_s)  # scenarios.rate_at's clip
-    return float(matched_speed(2 * lo, params)), float(matched_speed(2 * hi, params))
+    n = params.cfg.n_lanes
+    return float(matched_speed(n * lo, params)), float(matched_speed(n * hi, params))
 
 
 def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
@@ -108,14 +109,15 @@ def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         (low, high): float32 [obs_dim] each, oldest frame first like the observation.
     """
-    low = -np.ones(N_FEATURES, np.float64)
-    high = np.ones(N_FEATURES, np.float64)
+    n_feat, n_lanes = params.cfg.n_features, params.cfg.n_lanes
+    low = -np.ones(n_feat, np.float64)
+    high = np.ones(n_feat, np.float64)
     v_min, v_max = float(params.v_min), float(params.v_max)
     span = max(v_max, v_min + 1e-6) - v_min
     w_lo, w_hi = _warm_speeds(params)
     low[0:2] = min(-1.0, 2.0 * (w_lo - v_min) / span - 1.0)
     high[0:2] = max(1.0, 2.0 * (w_hi - v_min) / span - 1.0)
-    high[2:4] = max(1.0, _inflow_high(params))
+    high[2 : 2 + n_lanes] = max(1.0, _inflow_high(params))
     tile = (params.cfg.history,)
     return np.tile(low, tile).astype(np.float32), np.tile(high, tile).astype(np.float32)
 
@@ -127,7 +129,8 @@ def _with_trace(params: EnvParams, trace) -> EnvParams:
     (envs of one configuration then share one compilation), else the next multiple
     of 512 that holds it.
     """
-    longest = max(int(np.sum(np.asarray(trace.lanes) == lane)) for lane in (0, 1))
+    lanes = range(params.cfg.n_lanes)
+    longest = max(int(np.sum(np.asarray(trace.lanes) == lane)) for lane in lanes)
     capacity = params.cfg.trace_capacity if params.cfg.trace_capacity >= longest else None
     scen, cfg = ts.trace_scenario(trace.times_s, trace.lanes, params.cfg, trace.path, capacity)
     params = params.replace(cfg=cfg, scenario=scen)

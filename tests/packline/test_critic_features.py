@@ -29,7 +29,7 @@ def state(params):
 
 
 def _blocks(f, cfg: EnvConfig):
-    sizes = [cfg.box_capacity * pv.BOX_FEATURES, pv.PRODUCT_BINS, 8, cfg.max_delay_steps + 1]
+    sizes = [cfg.box_capacity * pv.box_features(cfg), pv.PRODUCT_BINS, 8, cfg.max_delay_steps + 1]
     sizes += [2 * pv.FUTURE_S, 2 * pv.FUTURE_S, 2]
     return np.split(np.asarray(f), np.cumsum(sizes)[:-1])
 
@@ -44,7 +44,7 @@ def test_shape_finite_jit_equals_eager(state, params):
 
 def test_boxes_oldest_first_with_their_fill(state, params):
     boxes, _, _, commands, *_ = _blocks(env.critic_extra(state, params), CFG)
-    rows = boxes.reshape(CFG.box_capacity, pv.BOX_FEATURES)
+    rows = boxes.reshape(CFG.box_capacity, pv.box_features(CFG))
     b = state.boxes
     tail = int(b.tail) % CFG.box_capacity
     done = np.asarray(b.placed + b.reserved)[tail] / 6.0

@@ -176,7 +176,7 @@ def test_infeed_capacity_is_checked():
 
 def test_the_ring_is_first_in_first_out_and_never_overwrites():
     """A push into a full lane is dropped and counted by tag; the ring keeps the rest."""
-    q = ifd.init(2)
+    q = ifd.init(2, 2)
     both, lane0 = jnp.array([True, True]), jnp.array([True, False])
     q, dropped = ifd.push(q, both, jnp.int32(5))
     q, _ = ifd.push(q, lane0, jnp.int32(7))

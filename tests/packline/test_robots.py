@@ -12,7 +12,7 @@ def _book(rb, r, ok, v):
 
 
 def test_book_writes_the_robots_tail_slot_and_wraps():
-    rb = rbt.init(4)
+    rb = rbt.init(4, 4)
     rb = rb.replace(q_tail=jnp.array([0, 0, 3, 0], jnp.int32), q_head=jnp.array([0, 0, 2, 0]))
     rb = _book(rb, 2, True, 100)  # slot 3
     rb = _book(rb, 2, True, 200)  # wraps to slot 0
@@ -35,7 +35,7 @@ def test_book_writes_the_robots_tail_slot_and_wraps():
 
 
 def test_book_without_a_robot_changes_nothing():
-    rb = rbt.init(4)
+    rb = rbt.init(4, 4)
     after = _book(rb, 1, False, 100)
     for a, b in zip(jax.tree_util.tree_leaves(rb), jax.tree_util.tree_leaves(after)):
         np.testing.assert_array_equal(a, b)
@@ -49,13 +49,13 @@ def _due_pick(hand, hand_place, pick=100):
 
     params = env.make_params()
     tk = ticks(params)
-    boxes = bx.init(8)
+    boxes = bx.init(8, 2)
     boxes = boxes.replace(
         active=boxes.active.at[0].set(True),
         index=boxes.index.at[0].set(7),
         reserved=boxes.reserved.at[0, 0].set(1),
     )
-    rb = rbt.book(rbt.init(4), jnp.int32(0), jnp.bool_(True), pick, pick + 7, 7, True, 5, 1, 50)
+    rb = rbt.book(rbt.init(4, 4), jnp.int32(0), jnp.bool_(True), pick, pick + 7, 7, True, 5, 1, 50)
     rb = rb.replace(hand=rb.hand.at[0].set(hand), hand_place=rb.hand_place.at[0].set(hand_place))
     return rbt.picks(rb, boxes, jnp.int32(pick), params, tk)
 
