@@ -34,7 +34,8 @@ class ControllerSpec:
         kind: ``baseline``, ``constant``, ``feedforward``, ``counterff``, ``rl`` or
             ``oracle``.
         make: builds ``act(state, params) -> action`` for given env params.
-        delta_s: default planned delay (the baseline is part of the machine: 0).
+        delta_s: default planned delay (the baseline is part of the machine: 0; None:
+            the machine file's, 8 s on the reference).
         env_overrides: env options the controller needs (a policy's training setup,
             a profile's delays).
         steps: the longest run it can drive (a profile's rows from t = 0), or None.
@@ -45,20 +46,24 @@ class ControllerSpec:
     name: str
     kind: str
     make: Callable
-    delta_s: float
+    delta_s: float | None
     env_overrides: dict
     steps: int | None = None  # control steps from t = 0 it can run (a profile's rows)
     # Per-trace inputs (the searched bound's profile): inputs(traces, log_len, opts) gives a
     # function (trace, params) -> {"inputs": array, row extras}; then make takes the inputs.
     inputs: Callable | None = None
+    # A policy's machine record ({name, layout, sha256}); None: no layout of its own.
+    machine: dict | None = None
 
 
-def shipped_policy_path() -> Path:
-    """The policy shipped with the package."""
-    return Path(str(resources.files("packline") / "data" / "policies" / SHIPPED_POLICY))
+def shipped_policy_path(machine: str = "reference") -> Path:
+    """The policy shipped with the package for a shipped machine (``ppo_default.msgpack``
+    for the reference line, ``ppo_NAME.msgpack`` for the others)."""
+    name = SHIPPED_POLICY if machine == "reference" else f"ppo_{machine}.msgpack"
+    return Path(str(resources.files("packline") / "data" / "policies" / name))
 
 
-def parse(spec: str) -> ControllerSpec:
+def parse(spec: str, machine: str = "reference") -> ControllerSpec:
     """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``,
     ``rl[:PATH]``, ``oracle[:LEAD_S[:FACTOR]]`` or ``profile:FILE``.
 
@@ -72,6 +77,7 @@ def parse(spec: str) -> ControllerSpec:
     one per trace; see :mod:`eval.profile_log`), with the delays it was recorded with.
     ``bound[:GENERATIONS[:POPULATION]]`` is the searched bound of each trace
     (:mod:`eval.profile_search`), with the shipped policy's delays.
+    ``rl`` alone is the policy shipped for ``machine`` (a shipped machine's name).
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
@@ -86,10 +92,10 @@ def parse(spec: str) -> ControllerSpec:
         return _feed_forward(arg)
     if kind == "counterff" and not arg:
         return ControllerSpec(
-            "counterff", "counterff", lambda p: pc.counter_feed_forward(), 8.0, {}
+            "counterff", "counterff", lambda p: pc.counter_feed_forward(), None, {}
         )
     if kind == "rl":
-        return _rl(Path(arg) if arg else shipped_policy_path(), "rl" if not arg else None)
+        return _rl(Path(arg) if arg else shipped_policy_path(machine), "rl" if not arg else None)
     if kind == "oracle":
         return _oracle(arg)
     if kind == "profile":
@@ -119,24 +125,24 @@ def _oracle(arg: str) -> ControllerSpec:
     lead = _number(lead_arg, 8.0, 0.0, 60.0, "oracle lead [s]")
     factor = _number(factor_arg, 1.0, 0.5, 1.5, "oracle speed factor")
     name = f"oracle:{lead:g}" + (f":{factor:g}" if factor_arg else "")
-    return ControllerSpec(name, "oracle", lambda p: pc.oracle(lead, factor=factor), 8.0, {})
+    return ControllerSpec(name, "oracle", lambda p: pc.oracle(lead, factor=factor), None, {})
 
 
 def _feed_forward(arg: str) -> ControllerSpec:
     if not arg:
-        return ControllerSpec("feedforward", "feedforward", lambda p: pc.feed_forward(), 8.0, {})
+        return ControllerSpec("feedforward", "feedforward", lambda p: pc.feed_forward(), None, {})
     window = _number(arg, 0.0, 0.0, 60.0, "feed-forward window [s]")
     # Whether the window is whole control steps of the inflow window is checked per params.
     return ControllerSpec(
-        f"feedforward:{window:g}", "feedforward", lambda p: pc.feed_forward(window), 8.0, {}
+        f"feedforward:{window:g}", "feedforward", lambda p: pc.feed_forward(window), None, {}
     )
 
 
 def _constant(arg: str) -> ControllerSpec:
     if not arg:
-        return ControllerSpec("constant", "constant", lambda p: pc.constant(p.v_nominal), 8.0, {})
+        return ControllerSpec("constant", "constant", lambda p: pc.constant(p.v_nominal), None, {})
     speed = _number(arg, 0.0, 0.0, 10.0, "constant speed [m/s]")
-    return ControllerSpec(f"constant:{speed:g}", "constant", lambda p: pc.constant(speed), 8.0, {})
+    return ControllerSpec(f"constant:{speed:g}", "constant", lambda p: pc.constant(speed), None, {})
 
 
 def _rl(path: Path, name: str | None = None) -> ControllerSpec:
@@ -154,8 +160,10 @@ def _rl(path: Path, name: str | None = None) -> ControllerSpec:
         return act
 
     overrides = dict(policy.env_overrides)
-    delta = float(overrides.get("delta_s", 8.0))
-    return ControllerSpec(name or f"rl:{path}", "rl", make, delta, overrides)
+    delta = overrides.get("delta_s")
+    delta = None if delta is None else float(delta)
+    label = name or f"rl:{path}"
+    return ControllerSpec(label, "rl", make, delta, overrides, machine=policy.machine)
 
 
 def _profile(arg: str) -> ControllerSpec:
@@ -174,7 +182,7 @@ def _profile(arg: str) -> ControllerSpec:
 
     opts = prof.options
     over = {k: float(opts[k]) for k in ("gamma_s",) if k in opts}
-    delta = float(opts.get("delta_s", 8.0))
+    delta = float(opts["delta_s"]) if "delta_s" in opts else None
     return ControllerSpec(f"profile:{arg}", "profile", make, delta, over, steps=last + 1)
 
 

@@ -196,7 +196,9 @@ def _draw(axes, t, replays, window, shade):
 
     ax0, ax1, ax2, ax3 = axes
     first = replays[0].log
-    for lane, grey in ((0, "0.2"), (1, "0.6")):
+    lanes = sum(1 for k in first if k.startswith("inflow"))
+    for lane in range(lanes):
+        grey = f"{0.2 + 0.5 * lane / max(lanes - 1, 1):.2f}"
         ax0.plot(t, moving_rate(first[f"inflow{lane}"], window), color=grey, label=f"lane {lane}")
     for i, rep in enumerate(replays):
         ax1.plot(t, rep.log["speed"], color=f"C{i}", lw=1, label=rep.label)

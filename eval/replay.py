@@ -30,9 +30,20 @@ from packline import env, episode
 from packline import metrics as mt
 from packline import trace_scenario as ts
 from packline import traces as tr
-from packline.config import EnvConfig
+from packline.config import EnvConfig, machine_config
+from packline.machine import load_machine
+from train.policy import check_machine
 
+# The per-second log of a two-lane line; a line of n lanes logs inflow0 .. inflow{n-1}.
 LOG_KEYS = ("command", "speed", "inflow0", "inflow1", "lost", "partial", "empty")
+
+
+def log_keys(n_lanes: int) -> tuple[str, ...]:
+    """The per-second log's keys of a line of ``n_lanes`` lanes (``LOG_KEYS`` for two)."""
+    inflow = tuple(f"inflow{lane}" for lane in range(n_lanes))
+    return ("command", "speed", *inflow, "lost", "partial", "empty")
+
+
 # Per step too, for the run log (``eval.run --log``): the controller's raw action, the
 # command executing in [k, k + 1), the executed speed at k, the detections per tick.
 STEP_KEYS = ("action", "executing", "speed_at_k", "detections")
@@ -53,6 +64,7 @@ class ReplayOptions:
         delta_s: planned delay [s], or None for the controller's.
         obs_matching: False forces the plain observation; None keeps the controller's.
         progress: show a progress bar on stderr.
+        machine: the machine file (a shipped name or a path) the traces replay on.
     """
 
     dt: float = 0.05
@@ -64,6 +76,7 @@ class ReplayOptions:
     obs_matching: bool | None = None
     progress: bool = False
     batch: bool = False
+    machine: str = "reference"
 
     def __post_init__(self):
         if self.batch and self.repeats > 0:
@@ -90,16 +103,22 @@ class Evaluation:
     logs: list[dict]
 
 
-def load_traces(paths: Sequence[str | Path] | None, suite: str = "validation") -> list:
-    """Traces from files, or a packaged suite (the validation set by default).
+def load_traces(
+    paths: Sequence[str | Path] | None, suite: str = "validation", machine: str = "reference"
+) -> list:
+    """Traces from files, or a machine's packaged suite (the validation set by default).
+
+    A row's lane must be one of the machine's lanes.
 
     Raises:
         packline.traces.TraceError: an unreadable or malformed file (a ValueError).
         ValueError: an unknown suite.
+        packline.machine.MachineError: a bad machine file.
     """
+    m = load_machine(machine)
     if paths:
-        return [tr.load_trace(p) for p in paths]
-    return tr.load_suite(suite)
+        return [tr.load_trace(p, m.n_lanes) for p in paths]
+    return tr.load_suite(suite, m.name, m.n_lanes)
 
 
 def head(trace: tr.Trace, seconds: float) -> tr.Trace:
@@ -117,10 +136,22 @@ def head(trace: tr.Trace, seconds: float) -> tr.Trace:
 
 
 def controller_overrides(spec, opts: ReplayOptions) -> dict:
-    """The env options ``spec`` runs with, after the options' delays and matching."""
+    """The env options ``spec`` runs with, after the options' delays and matching.
+
+    A planned delay of None (neither the options' nor the controller's) is the
+    machine's own (``delta_s`` of its file).
+
+    Raises:
+        ValueError: a policy trained on a machine of another layout than the options'.
+    """
+    if spec.machine is not None:
+        check_machine(spec.machine, opts.machine, spec.name)
     over = dict(spec.env_overrides)
+    over["machine"] = opts.machine
     default_delta = over.get("delta_s", spec.delta_s)
-    over["delta_s"] = opts.delta_s if opts.delta_s is not None else default_delta
+    delta = opts.delta_s if opts.delta_s is not None else default_delta
+    if delta is not None:
+        over["delta_s"] = delta
     if opts.gamma_s is not None:
         over["gamma_s"] = opts.gamma_s
     if opts.obs_matching is False:
@@ -132,14 +163,18 @@ def replay_setup(traces, overrides: dict, dt: float, warmup_s: float):
     """What replaying ``traces`` with one compiled runner needs.
 
     Returns:
-        (cfg, overrides, capacity): the static config (tick, warm-up, and the
-        history of ``overrides``), the remaining machine overrides, and the trace
-        capacity that fits the busiest lane of any trace.
+        (cfg, overrides, capacity): the static config (the machine's of
+        ``overrides["machine"]``, the reference without one; tick, warm-up, and the
+        history of ``overrides``), the remaining machine overrides (the machine
+        still among them), and the trace capacity that fits the busiest lane of
+        any trace.
     """
     over = dict(overrides)
-    history = int(over.pop("history", EnvConfig.history))
-    cfg = EnvConfig(dt=dt, history=history, warmup_s=warmup_s)
-    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
+    m = load_machine(over.get("machine"))
+    history = int(over.pop("history", m.history))
+    cfg = machine_config(m, EnvConfig(dt=dt, history=history, warmup_s=warmup_s))
+    lanes = range(cfg.n_lanes)
+    longest = max(max(int((t.lanes == ln).sum()) for ln in lanes) for t in traces)
     return cfg, over, ts.trace_capacity(longest)
 
 
@@ -161,15 +196,18 @@ def final_summary(params, act, n_steps, key):
 def _log_row(s: episode.Step, params) -> dict:
     """One step's entries of the per-second log."""
     c = s.after.counters
+    inflow = {
+        f"inflow{lane}": s.after.buckets[-1, lane].astype(jnp.float32)
+        for lane in range(params.cfg.n_lanes)
+    }
     return dict(
+        **inflow,
         action=s.action,
         executing=s.info["executing_speed"],
         speed_at_k=s.before.v,
         detections=s.info["detections"],
         command=env.speed_of_action(jnp.clip(s.action, -1, 1), params),
         speed=s.after.v,
-        inflow0=s.after.buckets[-1, 0].astype(jnp.float32),
-        inflow1=s.after.buckets[-1, 1].astype(jnp.float32),
         lost=mt.lost(c)[0].astype(jnp.float32),
         partial=c.boxes_out[2, 0].astype(jnp.float32),
         empty=c.boxes_out[1, 0].astype(jnp.float32),
@@ -181,13 +219,15 @@ def logged_episode(params, act, n_steps, key, log_len: int):
 
     Returns:
         (summary, logs): Table I counters, and per step float32 [log_len] for each
-        of ``LOG_KEYS`` and ``STEP_KEYS`` (``detections`` int32 [log_len, ticks, 2]),
+        of ``log_keys(n_lanes)`` and ``STEP_KEYS`` (``detections`` int32 [log_len,
+        ticks, n_lanes]),
         plus ``warmup``: the warm-up's steps as ``env.reset_logged`` logs them.
     """
     state, warm = env.reset_logged(key, params)
     tps = params.cfg.ticks_per_step
-    logs = {k: jnp.zeros((log_len,), jnp.float32) for k in LOG_KEYS + STEP_KEYS[:-1]}
-    logs["detections"] = jnp.zeros((log_len, tps, 2), jnp.int32)
+    keys = log_keys(params.cfg.n_lanes) + STEP_KEYS[:-1]
+    logs = {k: jnp.zeros((log_len,), jnp.float32) for k in keys}
+    logs["detections"] = jnp.zeros((log_len, tps, params.cfg.n_lanes), jnp.int32)
 
     def fold(logs, s: episode.Step):
         row = _log_row(s, params)
@@ -346,6 +386,10 @@ def trace_row(trace, params, controller: str, opts: ReplayOptions, **metrics) ->
         duration_s=trace.duration_s,
         **metrics,
     )
+    if opts.machine != "reference":  # the reference's rows stay as they were
+        row["machine"] = load_machine(opts.machine).name
+        if "/data/machines/" in Path(trace.path).as_posix():
+            row["trace_kind"] = "generator"  # a shipped machine's set: the generator's kind
     row.update(tables.constraint_checks(row, float(params.a_max)))
     check_replayed(trace.name, row["products_detected"], len(trace))
     return row
@@ -354,10 +398,15 @@ def trace_row(trace, params, controller: str, opts: ReplayOptions, **metrics) ->
 def table_title(rows: list[dict]) -> str:
     """The table's first line: controller, delays, tick and observation matching."""
     r = rows[0]
-    return (
+    title = (
         f"{r['controller']}  gamma={r['gamma_s']:g} s  delta={r['delta_s']:g} s"
         f"  dt={r['dt_s']:g} s  obs_matching={r['obs_matching']}"
     )
+    if "machine" in r:
+        title += f"  machine={r['machine']}"
+        if r.get("trace_kind") == "generator":
+            title += " (traces of the generator's kind)"
+    return title
 
 
 InputsFn = Callable[[object, object], dict]  # (trace, params) -> {"inputs": ..., row extras}

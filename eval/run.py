@@ -24,7 +24,7 @@ from pathlib import Path
 
 from eval import controller_specs as ec
 from eval import replay, tables
-from eval.cli import add_suite_arg
+from eval.cli import add_machine_arg, add_suite_arg
 from eval.plots import speed_plot
 from eval.profile_log import write_run_logs
 from packline.config import EnvConfig
@@ -44,12 +44,16 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     add_suite_arg(p)
-    p.add_argument("--gamma", type=float, default=None, help="control delay [s] (default 1)")
+    add_machine_arg(p)
+    p.add_argument(
+        "--gamma", type=float, default=None, help="control delay [s] (default: the machine's, 1)"
+    )
     p.add_argument(
         "--delta",
         type=float,
         default=None,
-        help="planned delay [s] (default: 0 for baseline, 8 otherwise)",
+        help="planned delay [s] (default: 0 for baseline, the machine's otherwise: 8 on the "
+        "reference)",
     )
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
@@ -98,6 +102,7 @@ def options(args: argparse.Namespace) -> replay.ReplayOptions:
         obs_matching=False if args.no_obs_matching else None,
         progress=not args.no_progress,
         batch=args.batch,
+        machine=args.machine,
     )
 
 
@@ -120,8 +125,8 @@ def main(argv=None) -> int:
         return 2
     args.repeats = (0 if args.batch else 3) if args.repeats is None else args.repeats
     try:
-        spec = ec.parse(args.controller)
-        traces = replay.load_traces(args.trace, args.suite)
+        spec = ec.parse(args.controller, args.machine)
+        traces = replay.load_traces(args.trace, args.suite, args.machine)
         ev = replay.evaluate(spec, traces, options(args))
     except ValueError as err:  # bad spec, unreadable trace, a tick too coarse
         print(f"error: {err}", file=sys.stderr)

@@ -38,7 +38,7 @@ import numpy as np
 
 from eval import controller_specs as ec
 from eval import replay, tables
-from eval.cli import add_suite_arg
+from eval.cli import add_machine_arg, add_suite_arg
 from packline import env
 from packline import trace_scenario as ts
 from packline.config import SCENARIO_RANGES, EnvConfig
@@ -150,7 +150,7 @@ def sweep(
         ValueError: a profile shorter than a line.
         RuntimeError: a replay that lost track of a product (an internal error).
     """
-    over = {"delta_s": spec.delta_s, **spec.env_overrides}
+    over = replay.controller_overrides(spec, opts)
     cfg, base, capacity = replay.replay_setup(traces, over, opts.dt, opts.warmup_s)
     cfg = dataclasses.replace(cfg, warmup_array=True)  # every phase in one program
     lines, meta = [], []
@@ -351,6 +351,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: validation)")
     add_suite_arg(p)
+    add_machine_arg(p)
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (jitter, warm-up)")
     p.add_argument(
@@ -399,8 +400,8 @@ def _grid_of(
     return sets, grid(sets), EnvConfig.warmup_s if warmup is None else warmup
 
 
-def _specs(names: list[str]) -> list[ec.ControllerSpec]:
-    specs = [ec.parse(c) for c in names]
+def _specs(names: list[str], machine: str = "reference") -> list[ec.ControllerSpec]:
+    specs = [ec.parse(c, machine) for c in names]
     labels = [s.name for s in specs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"--controller names a controller twice: {labels}")
@@ -425,10 +426,14 @@ def main(argv=None) -> int:
         sets, points, warmup = _grid_of(
             args.set or [], args.warmup, args.by_folder, bool(args.plot), args.chunk
         )
-        specs = _specs(args.controller)
-        traces = replay.load_traces(args.trace, args.suite)
+        specs = _specs(args.controller, args.machine)
+        traces = replay.load_traces(args.trace, args.suite, args.machine)
         opts = replay.ReplayOptions(
-            dt=args.dt, seed=args.seed, warmup_s=warmup, progress=not args.no_progress
+            dt=args.dt,
+            seed=args.seed,
+            warmup_s=warmup,
+            progress=not args.no_progress,
+            machine=args.machine,
         )
         rows = {s.name: sweep(s, traces, points, opts, args.chunk) for s in specs}
     except ValueError as err:

@@ -11,6 +11,8 @@ import dataclasses
 import json
 from typing import Any
 
+from packline.machine import load_machine
+
 # Environment options that a trained policy must be evaluated with.
 ENV_OVERRIDE_KEYS = (
     "gamma_s", "delta_s", "obs_matching", "history", "inflow_window_s", "inflow_source",
@@ -48,7 +50,12 @@ _LATE_DEFAULTS = {
     "trace_fraction": 0.0,
     "mu_accel": 0.0,
     "prior_frames": 1,
+    "machine": "reference",
 }
+# gamma_s and delta_s at this value mean the machine file's delays (resolved when the
+# config is made; a config always holds the numbers it trains with).
+MACHINE_DELAY = -1.0
+_MACHINE_DELAY_KEYS = ("gamma_s", "delta_s")
 # What a config written before an option existed meant by its absence: policies trained
 # before the infeed counter read the vision's detections. (The scenario options of
 # _LATE_DEFAULTS need no entry: their defaults are what the generator did before them,
@@ -57,8 +64,10 @@ _LATE_DEFAULTS = {
 _LEGACY_VALUES = {"inflow_source": "vision"}
 
 _HELP = {
-    "gamma_s": "control delay gamma [s]",
-    "delta_s": "planned delay delta [s]",
+    "machine": "the machine file the lines are built from: a shipped name (reference, tray, "
+    "wide, tall) or a TOML file (docs/machines.md)",
+    "gamma_s": "control delay gamma [s] (default: the machine file's; 1 on the reference)",
+    "delta_s": "planned delay delta [s] (default: the machine file's; 8 on the reference)",
     "obs_matching": "feed back the observation predicted for k + gamma + delta",
     "history": "steps of feature history in the observation",
     "inflow_window_s": "window of the observation's inflow feature [s] (the spec: 10)",
@@ -138,8 +147,11 @@ class PPOConfig:
     """Every PPO hyper-parameter plus the environment options.
 
     Attributes:
+        machine: the machine file (a shipped name or a path) of the training lines;
+            the reference by default (a late option, left out of `to_dict` there).
         gamma_s, delta_s, obs_matching, history, inflow_window_s, episode_s:
-            environment options, passed to `env.make_params`.
+            environment options, passed to `env.make_params`; the delays default to
+            the machine file's (``MACHINE_DELAY`` resolves to them).
         mu_prod, mu_box, mu_partial, zeta, mu_accel: reward weights of the training line
             (mu_accel, a hinge on the acceleration limit, is not the spec's: 0 by default).
         inflow_source: what the inflow features count, "counter" or "vision".
@@ -190,8 +202,9 @@ class PPOConfig:
     """
 
     # Environment options.
-    gamma_s: float = 1.0
-    delta_s: float = 8.0
+    machine: str = "reference"
+    gamma_s: float = MACHINE_DELAY
+    delta_s: float = MACHINE_DELAY
     obs_matching: bool = True
     history: int = 30
     inflow_window_s: float = 10.0
@@ -254,6 +267,11 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if MACHINE_DELAY in (self.gamma_s, self.delta_s):
+            m = load_machine(self.machine)
+            for key in _MACHINE_DELAY_KEYS:
+                if getattr(self, key) == MACHINE_DELAY:
+                    object.__setattr__(self, key, float(getattr(m, key)))
         if self.batch_size % self.num_minibatches:
             raise ValueError(
                 f"num_envs * rollout_len = {self.batch_size} is not divisible by "
@@ -299,7 +317,7 @@ class PPOConfig:
         """Keyword arguments for `env.make_params`."""
         keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *TRAINING_ONLY_KEYS, "episode_s")
         out = {k: getattr(self, k) for k in keys}
-        for k in (*SCENARIO_OPTION_KEYS, *LATE_REWARD_KEYS):
+        for k in (*SCENARIO_OPTION_KEYS, *LATE_REWARD_KEYS, "machine"):
             if getattr(self, k) != _LATE_DEFAULTS[k]:
                 out[k] = getattr(self, k)
         return out
@@ -310,7 +328,13 @@ class PPOConfig:
         return {k: getattr(self, k) for k in ENV_OVERRIDE_KEYS}
 
     def replace(self, **changes: Any) -> PPOConfig:
-        """Returns a copy with `changes` applied (validated)."""
+        """Returns a copy with `changes` applied (validated).
+
+        A new ``machine`` brings its own delays unless ``changes`` gives them.
+        """
+        if "machine" in changes and changes["machine"] != self.machine:
+            for key in _MACHINE_DELAY_KEYS:
+                changes.setdefault(key, MACHINE_DELAY)
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -369,6 +393,8 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
             kwargs.update(nargs="+", type=int, metavar="N")
         else:
             kwargs["type"] = type(field.default)
+        if field.name in _MACHINE_DELAY_KEYS:
+            kwargs["help"] = _HELP[field.name]
         group.add_argument(*flags, **kwargs)
 
 

@@ -4,8 +4,11 @@ File layout (one msgpack map):
     format:  "packline.policy"
     version: FORMAT_VERSION
     meta:    JSON string {config, env_overrides, obs_dim, actor_dim, hidden_sizes,
-             shapes}; obs_dim is the trainer's input size, actor_dim the
-             observation the policy acts on (smaller with a privileged critic)
+             shapes[, machine]}; obs_dim is the trainer's input size, actor_dim the
+             observation the policy acts on (smaller with a privileged critic);
+             machine the machine it was trained on ({name, layout, sha256} of
+             `packline.machine.Machine.record`), absent for the shipped reference
+             line (a file without it reads as the reference)
     params:  flax state dict of the actor-critic parameters
     norm:    {"count", "mean", "m2"} running statistics of the trainer's input
 
@@ -23,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
+from packline.machine import Machine, load_machine
 from train import checkpoint, networks
 from train.config import PPOConfig
 from train.normalize import RunningNorm, normalize
@@ -51,6 +55,8 @@ class Policy:
             `actor_extra` (static; see `PPOConfig.actor_state`).
         prior_frames: newest history frames the prior's inflow is averaged over
             (static; see `PPOConfig.prior_frames`).
+        machine_json: the machine record of the file (`Machine.record` as JSON; static),
+            empty for the reference line.
     """
 
     params: Any
@@ -64,6 +70,13 @@ class Policy:
     ff_prior: bool = struct.field(pytree_node=False, default=False)
     actor_state: bool = struct.field(pytree_node=False, default=False)
     prior_frames: int = struct.field(pytree_node=False, default=1)
+    machine_json: str = struct.field(pytree_node=False, default="")
+
+    @property
+    def machine(self) -> dict[str, Any]:
+        """The machine it was trained on: {name, layout, sha256} (the reference's if
+        the file records none)."""
+        return json.loads(self.machine_json) if self.machine_json else reference_record()
 
     @property
     def env_overrides(self) -> dict[str, Any]:
@@ -116,8 +129,49 @@ class Policy:
         return networks.deterministic_action(mean).astype(jnp.float32)
 
 
-def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
-    """Wraps trained parameters and statistics into a `Policy`."""
+def reference_record() -> dict[str, Any]:
+    """The shipped reference line's machine record."""
+    return load_machine("reference").record()
+
+
+def machine_record(config: PPOConfig) -> dict[str, Any] | None:
+    """What a policy file records of its machine; None for the shipped reference line
+    (a file without a record reads as the reference, as every file before machines)."""
+    record = load_machine(config.machine).record()
+    return None if record == reference_record() else record
+
+
+def layout_difference(record: dict[str, Any], machine: str | Machine) -> str:
+    """How the layout of a machine record (``Policy.machine``) differs from ``machine``'s
+    ("" if it does not)."""
+    mine, theirs = record["layout"], load_machine(machine).layout()
+    return "; ".join(f"{k} {mine.get(k)} vs {v}" for k, v in theirs.items() if mine.get(k) != v)
+
+
+def check_machine(record: dict[str, Any], machine: str | Machine, what: str = "policy") -> None:
+    """Refuse a policy (its machine record) of another layout than ``machine``'s.
+
+    Raises:
+        ValueError: naming both machines and every difference of their layouts.
+    """
+    diff = layout_difference(record, machine)
+    if diff:
+        name = load_machine(machine).name
+        raise ValueError(
+            f"{what} was trained on machine {record['name']!r}, whose layout differs from "
+            f"machine {name!r}'s ({record['name']} vs {name}): {diff}"
+        )
+
+
+def make_policy(
+    params, norm: RunningNorm, config: PPOConfig, record: dict[str, Any] | None = None
+) -> Policy:
+    """Wraps trained parameters and statistics into a `Policy`.
+
+    ``record`` is a file's machine record; None: the record of ``config.machine``.
+    """
+    if record is None and config.machine != "reference":
+        record = machine_record(config)
     return Policy(
         params=params,
         norm=norm,
@@ -130,6 +184,7 @@ def make_policy(params, norm: RunningNorm, config: PPOConfig) -> Policy:
         ff_prior=bool(config.ff_prior),
         actor_state=bool(config.actor_state),
         prior_frames=int(config.prior_frames),
+        machine_json=json.dumps(record, sort_keys=True) if record else "",
     )
 
 
@@ -155,6 +210,9 @@ def save_policy(path: str, params, normaliser: RunningNorm, config: PPOConfig) -
         "hidden_sizes": list(config.hidden_sizes),
         "shapes": serialization.to_state_dict(shapes),
     }
+    record = machine_record(config)
+    if record is not None:
+        meta["machine"] = record
     to_np = lambda tree: jax.tree_util.tree_map(np.asarray, tree)  # noqa: E731
     payload = {
         "format": FORMAT,
@@ -209,4 +267,5 @@ def load_policy(path: str) -> Policy:
         )
     )
     norm = checkpoint.restore_into(norm_template, norm_leaves, what=f"policy file {path!r} norm")
-    return make_policy(params, norm, config)
+    # The file's own record: the machine file may have moved or changed since.
+    return make_policy(params, norm, config, meta.get("machine"))

@@ -120,7 +120,10 @@ def test_generator_traces_are_the_generators_scenarios_and_round_trip(tmp_path, 
 
     out = tmp_path / "g"
     assert tg.main(["--out", str(out), "--generator", "7", "--durations", "40,30"]) == 0
-    assert "2 generator traces (seed 7)" in capsys.readouterr().out
+    assert (
+        "2 validation-kind generator traces of machine reference (seed 7)"
+        in capsys.readouterr().out
+    )
     first = tr.load_trace(out / "generated_1.csv")
     second = tr.load_trace(out / "generated_2.csv")
     key = jax.random.split(jax.random.PRNGKey(7), 2)[1]
