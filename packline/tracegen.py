@@ -168,20 +168,36 @@ def write_trace(trace: tr.Trace, path: str | Path) -> Path:
 VALIDATION_DURATIONS_S = (600.0, 660.0, 540.0, 720.0, 630.0, 600.0, 780.0)
 
 
+# The stop kind of the generator (``--kind stoppages``): stops in every trace (one lane
+# or all, 2-20 s, caught up at 1.2 x the lane's rate, as the reference's stop set), the
+# event times spread over each trace rather than an 1800-s episode, and the last trace a
+# start-up from an empty line.
+STOP_KIND = dict(stop_prob=0.25, stop_max_s=20.0, both_stop_prob=0.25, surge_lo=1.2, surge_hi=1.2)
+KINDS = ("validation", "stoppages")
+
+
 def generator_traces(
-    durations_s: tuple[float, ...], seed: int, name: str = "generated", **overrides
+    durations_s: tuple[float, ...],
+    seed: int,
+    name: str = "generated",
+    kind: str = "validation",
+    **overrides,
 ) -> list[tr.Trace]:
     """Scenarios of the randomised training generator, as traces.
 
     The generator with its drift, dips, oscillations, steps and gaps (and, with
     ``stop_prob`` and the other scenario options, its stops): traces of the
     validation kind that nobody trained on when ``seed`` is not a training seed.
+    ``kind="stoppages"`` adds :data:`STOP_KIND`'s stops (their times spread over
+    each trace's own length) and makes the last trace a start-up.
 
     Args:
         durations_s: one trace per length [s].
         seed: PRNG seed; trace i uses the i-th key split from it.
         name: traces are named ``{name}_{i}`` from 1.
-        **overrides: machine parameters, as ``packline.env.make_params``.
+        kind: ``validation`` or ``stoppages``.
+        **overrides: machine parameters, as ``packline.env.make_params``
+            (``machine="tray"`` for another machine's lanes and rates).
 
     Returns:
         One trace per duration (detections on the generator's tick, no file).
@@ -193,10 +209,16 @@ def generator_traces(
 
     if not durations_s or min(durations_s) <= 0:
         raise ValueError(f"durations must be positive seconds, got {list(durations_s)}")
-    params = env.make_params(**overrides)
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     keys = jax.random.split(jax.random.PRNGKey(seed), len(durations_s))
     out = []
     for i, (key, seconds) in enumerate(zip(keys, durations_s)):
+        over = dict(overrides)
+        if kind == "stoppages":
+            startup = 1.0 if i == len(durations_s) - 1 else 0.0
+            over = {**STOP_KIND, "episode_s": seconds, "startup_prob": startup, **over}
+        params = env.make_params(**over)
         times, lanes = sc.sample_trace(key, params, seconds)
         out.append(tr.Trace(name=f"{name}_{i + 1}", path="", times_s=times, lanes=lanes))
     return out
@@ -237,6 +259,25 @@ def parser() -> argparse.ArgumentParser:
         help="with --generator: the traces' lengths [s] (default: the validation set's)",
     )
     p.add_argument(
+        "--machine",
+        default="reference",
+        metavar="FILE_OR_NAME",
+        help="with --generator: the machine whose lanes and nominal rates the traces have "
+        "(a shipped name or a machine file; default reference)",
+    )
+    p.add_argument(
+        "--kind",
+        choices=KINDS,
+        default="validation",
+        help="with --generator: validation (no stop) or stoppages (stops of one lane or all "
+        "in every trace, 2-20 s, caught up at 1.2 x the rate; the last trace a start-up)",
+    )
+    p.add_argument(
+        "--name",
+        default="generated",
+        help="with --generator: traces are NAME_1.csv, NAME_2.csv, ... (default generated)",
+    )
+    p.add_argument(
         "--catchup",
         type=float,
         default=d.catchup,
@@ -247,12 +288,15 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _write_generated(args: argparse.Namespace) -> int:
-    made = generator_traces(tuple(args.durations), args.generator)
+    made = generator_traces(
+        tuple(args.durations), args.generator, args.name, args.kind, machine=args.machine
+    )
     out = Path(args.out)
     for trace in made:
         write_trace(trace, out / f"{trace.name}.csv")
     products = sum(len(t) for t in made)
-    print(f"{out}: {len(made)} generator traces (seed {args.generator}), {products} products")
+    what = f"{args.kind}-kind generator traces of machine {args.machine} (seed {args.generator})"
+    print(f"{out}: {len(made)} {what}, {products} products")
     return 0
 
 
@@ -268,6 +312,9 @@ def _mixed_modes(args: argparse.Namespace) -> str | None:
         return f"--generator writes the generator's scenarios; {flags} shape hand-built traces"
     if args.generator is None and args.durations != default.durations:
         return "--durations sets the lengths of --generator's traces; give --duration instead"
+    for flag in ("machine", "kind", "name"):
+        if args.generator is None and getattr(args, flag) != getattr(default, flag):
+            return f"--{flag} shapes --generator's traces (hand-built ones are two-lane)"
     return None
 
 

@@ -1,0 +1,28 @@
+"""The trainer's hash of 3 default updates: the bits a change of the trainer or the env
+must keep (or explain).
+
+    python results/trainer_hash.py [--machine NAME]
+
+Trains ``PPOConfig()`` (on ``--machine``) for 3 updates in memory and prints the first
+16 hex digits of the sha256 of every leaf of the TrainState
+(``train.distributed.fingerprint``). 6bad4bb32a16a07a on the reference, 2026-12-23,
+before and after machine files (issue 39).
+"""
+
+import argparse
+
+from train import distributed, ppo
+from train.config import PPOConfig
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--machine", default="reference")
+    args = p.parse_args()
+    config = PPOConfig().replace(machine=args.machine)
+    res = ppo.train(config, save=False, progress=False, stop_at_update=3, tensorboard=False)
+    print("hash3", distributed.fingerprint(res.state).tobytes().hex()[:16])
+
+
+if __name__ == "__main__":
+    main()
