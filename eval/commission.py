@@ -102,7 +102,7 @@ async def checks(endpoint: str, creds: local.Credentials, passwords: dict[str, s
         try:
             anon = await _session(endpoint, creds)
             break
-        except (OSError, asyncio.TimeoutError, ua.UaError):
+        except (TimeoutError, OSError, ua.UaError):
             if time.monotonic() > end:
                 raise RuntimeError(f"no plant listening on {endpoint} within {wait_s} s") from None
             await asyncio.sleep(0.5)

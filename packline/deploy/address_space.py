@@ -243,7 +243,7 @@ class TypedVariable:
 
     async def write(self, value: Any, when: datetime.datetime | None = None) -> None:
         """Write ``value`` with source and server timestamps ``when`` (now if None)."""
-        when = when or datetime.datetime.now(datetime.timezone.utc)
+        when = when or datetime.datetime.now(datetime.UTC)
         dv = ua.DataValue(self.variant(value), SourceTimestamp=when, ServerTimestamp=when)
         await self.server.write_attribute_value(self.node.nodeid, dv)
 

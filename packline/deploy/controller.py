@@ -165,7 +165,7 @@ class Controller:
                     return
             except (SpecMismatch, AccessDenied, CertificateRefused):
                 raise
-            except (OSError, asyncio.TimeoutError, ua.UaError, ConnectionError) as err:
+            except (TimeoutError, OSError, ua.UaError, ConnectionError) as err:
                 _log.warning("plant %s: %r; retrying in %.1f s", self.options.endpoint, err, delay)
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(self._stop.wait(), delay)

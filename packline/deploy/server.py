@@ -171,7 +171,7 @@ class PlantServer:
 
     async def write(self, values: dict, when: datetime.datetime | None = None) -> None:
         """Write variables by path, each with its declared type (TypeError otherwise)."""
-        when = when or datetime.datetime.now(datetime.timezone.utc)
+        when = when or datetime.datetime.now(datetime.UTC)
         for path, value in values.items():
             await self.nodes[path].write(value, when)
 
@@ -183,7 +183,7 @@ class PlantServer:
         them by it. The status variables follow, while the controller computes.
         """
         self.gate.open(step)
-        when = datetime.datetime.now(datetime.timezone.utc)
+        when = datetime.datetime.now(datetime.UTC)
         await self.write({"Control/Observation": obs}, when)
         await self.write({"Control/ControlStep": step}, when)
         await self.write(status, when)
