@@ -47,9 +47,11 @@ from tqdm import tqdm
 from eval import controller_specs as ec
 from eval import replay
 from eval.bench_distributed import two_process_env_steps_per_s
+from eval.cli import add_machine_arg
 from eval.profile_log import write_run_logs
 from packline import env, episode
 from packline import traces as tr
+from packline.machine import load_machine
 from train import ppo, rollout
 from train.config import PPOConfig
 
@@ -99,15 +101,20 @@ def _median_wall(step, carry, repeats: int) -> tuple[float, float]:
 
 
 def benchmark(
-    lines: int, steps: int, repeats: int, dt: float = 0.05, one_at_a_time: bool = False
+    lines: int,
+    steps: int,
+    repeats: int,
+    dt: float = 0.05,
+    one_at_a_time: bool = False,
+    machine: str = "reference",
 ) -> dict:
     """Median simulated seconds per wall second (and line-ticks per second).
 
-    The lines are split over as many host devices as divide them (one for one line);
-    each device steps its block vmapped, or with ``one_at_a_time`` line after line
-    (see :func:`_roll`).
+    The lines (of ``machine``) are split over as many host devices as divide them
+    (one for one line); each device steps its block vmapped, or with
+    ``one_at_a_time`` line after line (see :func:`_roll`).
     """
-    params = env.make_params(dt=dt)
+    params = env.make_params(dt=dt, machine=machine)
     devices = jax.devices()
     use = max(k for k in range(1, len(devices) + 1) if lines % k == 0)
     mesh = Mesh(devices[:use], ("lines",))
@@ -266,13 +273,17 @@ def _overrides(config: PPOConfig) -> dict:
     return {n: getattr(config, n) for n in names if getattr(config, n) != getattr(default, n)}
 
 
-def computation_time(controller: str, trace_path: str, repeats: int, log_dir=None) -> dict:
-    """The paper's computation time: wall ms per simulated second of one line replaying
-    ``trace_path`` with ``controller`` (as ``eval.run`` times it), and the first run's
-    compile seconds; with ``log_dir`` the run log is written there (for SimPy)."""
-    opts = replay.ReplayOptions(repeats=repeats)
+def computation_time(
+    controller: str, trace_path: str, repeats: int, log_dir=None, machine: str = "reference"
+) -> dict:
+    """The paper's computation time: wall ms per simulated second of one line (of
+    ``machine``) replaying ``trace_path`` with ``controller`` (as ``eval.run`` times it),
+    and the first run's compile seconds; with ``log_dir`` the run log is written there
+    (for SimPy)."""
+    opts = replay.ReplayOptions(repeats=repeats, machine=machine)
     t0 = time.perf_counter()
-    ev = replay.evaluate(ec.parse(controller), [tr.load_trace(trace_path)], opts)
+    trace = tr.load_trace(trace_path, load_machine(machine).n_lanes)
+    ev = replay.evaluate(ec.parse(controller, machine), [trace], opts)
     total = time.perf_counter() - t0
     row = ev.rows[0]
     if log_dir is not None:
@@ -577,6 +588,13 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="a fast smoke run (not the figures)")
     p.add_argument("--no-peers", action="store_true", help="leave SimPy, brax and SB3 out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_machine_arg(p)
+    p.add_argument(
+        "--line-time",
+        metavar="CONTROLLER",
+        help="time one line of --machine replaying its first validation trace with CONTROLLER "
+        "(ms per simulated s, as eval.run times it)",
+    )
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
@@ -606,8 +624,24 @@ def main(argv=None) -> int:
         for a, b, e in zip(r["ours_update_s"], r["brax_update_s"], r["env_s"]):
             print(f"  turn: ours {a:.3f}  brax {b:.3f}  env {e:.3f}")
         return 0
+    if args.line_time is not None:
+        trace = str(tr.suite_trace_paths("validation", load_machine(args.machine).name)[0])
+        r = computation_time(args.line_time, trace, args.repeats, machine=args.machine)
+        print(
+            f"one line of {args.machine}, {args.line_time} on {Path(trace).name}: "
+            f"{r['ms_per_sim_s']:.4f} ms per simulated s (median of {args.repeats}; "
+            f"compilation {r['compile_s']:.1f} s apart)"
+        )
+        return 0
+    if args.machine != "reference" and args.lines is None:
+        p.error(
+            "the full table is the reference line's; with --machine give --lines N or "
+            "--line-time CONTROLLER"
+        )
     if args.lines is not None:
-        r = benchmark(args.lines, args.steps, args.repeats, args.dt, args.one_at_a_time)
+        r = benchmark(
+            args.lines, args.steps, args.repeats, args.dt, args.one_at_a_time, args.machine
+        )
         layout = "one at a time" if args.one_at_a_time else "vmapped"
         print(
             f"{r['lines']} lines ({layout}) on {r['devices']} device(s), dt={r['dt']} s: "

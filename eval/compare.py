@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from eval import tables
+from packline.machine import load_machine
 
 
 def rank_key(row: dict) -> tuple:
@@ -28,14 +29,26 @@ def rank_key(row: dict) -> tuple:
     )
 
 
-def load(paths: list[str]) -> dict[str, dict[str, dict]]:
-    """controller -> trace name -> row, from ``eval.run --json`` files (exit 2 if bad)."""
+def load(paths: list[str], machine: str | None = None) -> dict[str, dict[str, dict]]:
+    """controller -> trace name -> row, from ``eval.run --json`` files (exit 2 if bad).
+
+    Every run must be of one machine (``machine``'s name when given; a row without a
+    machine is the reference's): runs of two machines are not ranked together.
+    """
     out: dict[str, dict[str, dict]] = {}
+    seen: dict[str, str] = {}
     for p in paths:
         try:
             rows = json.loads(Path(p).read_text())["scenarios"]
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise SystemExit(f"error: {p}: not an eval.run --json file ({err})") from None
+        of = rows[0].get("machine", "reference")
+        seen.setdefault(of, p)
+        if machine is not None and of != machine:
+            raise SystemExit(f"error: {p}: a run of machine {of!r}, not {machine!r}")
+        if len(seen) > 1:
+            a, b = list(seen.items())[:2]
+            raise SystemExit(f"error: {b[1]} is a run of machine {b[0]!r}, {a[1]} of {a[0]!r}")
         name = rows[0]["controller"]
         if name in out:
             raise SystemExit(f"error: {p}: controller {name} given twice")
@@ -77,8 +90,19 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.compare", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", metavar="RUN.json", help="eval.run --json files")
     p.add_argument("--json", metavar="OUT", help="write the per-trace order as JSON")
+    p.add_argument(
+        "--machine",
+        default=None,
+        metavar="NAME",
+        help="refuse runs of any other machine (default: all runs of one machine, whichever)",
+    )
     args = p.parse_args(argv)
-    lines = compare(load(args.runs))
+    try:
+        name = None if args.machine is None else load_machine(args.machine).name
+    except ValueError as err:  # a bad machine file
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    lines = compare(load(args.runs, name))
     if not lines:
         print("error: the runs share no trace", file=sys.stderr)
         return 2

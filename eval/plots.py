@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from eval import controller_specs as ec
+from eval.cli import add_machine_arg
 from eval.replay import (
     DEFAULT_OPTIONS,
     ReplayOptions,
@@ -41,6 +42,7 @@ from packline import env, episode, trace_scenario
 from packline import metrics as mt
 from packline import traces as tr
 from packline.config import EnvConfig
+from packline.machine import load_machine
 from train.policy import load_policy
 
 # The ten entries of one observation frame (packline/observation.py), in order.
@@ -81,8 +83,9 @@ class Replay:
     log: dict
 
 
-def resolve_trace(trace: str) -> Path:
-    """A trace file, or the packaged trace of that name (any suite).
+def resolve_trace(trace: str, machine: str = "reference") -> Path:
+    """A trace file, or the packaged trace of that name (any suite of ``machine``, a
+    shipped machine's name).
 
     Raises:
         ValueError: neither a file nor a packaged trace's name.
@@ -91,10 +94,10 @@ def resolve_trace(trace: str) -> Path:
     if path.is_file():
         return path
     for suite in tr.SUITES:
-        for packaged in tr.suite_trace_paths(suite):
+        for packaged in tr.suite_trace_paths(suite, machine):
             if packaged.stem == trace:
                 return packaged
-    names = ", ".join(p.stem for s in tr.SUITES for p in tr.suite_trace_paths(s)[:1])
+    names = ", ".join(p.stem for s in tr.SUITES for p in tr.suite_trace_paths(s, machine)[:1])
     raise ValueError(f"trace {trace!r} is neither a file nor a packaged trace (e.g. {names})")
 
 
@@ -109,7 +112,7 @@ def replay_traces(
     Raises:
         ValueError: a bad controller spec, or a trace the tick cannot represent.
     """
-    ev = evaluate(ec.parse(controller), traces, opts)
+    ev = evaluate(ec.parse(controller, opts.machine), traces, opts)
     return [Replay(row["controller"], row, log) for row, log in zip(ev.rows, ev.logs)]
 
 
@@ -454,20 +457,26 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=0.05, help="simulation tick [s] (default 0.05)")
     p.add_argument("--seconds", type=float, help="replay only the trace's first SECONDS")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_machine_arg(p)
     return p
 
 
 def _replays(args) -> tuple[tr.Trace, list[Replay]]:
     """Check every input, then replay; ValueError on bad input."""
     for spec in args.controller:
-        ec.parse(spec)
-    trace = tr.load_trace(resolve_trace(args.trace))
+        ec.parse(spec, args.machine)
+    m = load_machine(args.machine)
+    trace = tr.load_trace(resolve_trace(args.trace, m.name), m.n_lanes)
     if args.seconds is not None:
         if not args.seconds > 0:
             raise ValueError(f"--seconds must be positive, got {args.seconds:g}")
         trace = head(trace, args.seconds)
     opts = ReplayOptions(
-        dt=args.dt, seed=args.seed, warmup_s=args.warmup, progress=not args.no_progress
+        dt=args.dt,
+        seed=args.seed,
+        warmup_s=args.warmup,
+        progress=not args.no_progress,
+        machine=args.machine,
     )
     return trace, run_controllers(trace, args.controller, opts)
 

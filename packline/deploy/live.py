@@ -47,7 +47,7 @@ def live_data(plant, window: int = WINDOW_STEPS) -> dict:
     records = plant.records[-window:]
     server = plant.server
     summary = plant.line.view.get("summary", {}) if plant.line.view else {}
-    c = plant._counts
+    c = plant.final_counts if plant.final_counts is not None else plant._counts
     dk = float(plant.line.params.cfg.control_s) if plant.line.params is not None else 1.0
     last = records[-1] if records else None
 

@@ -265,6 +265,9 @@ class Plant:
         self.trace_name = ""
         self.started = False  # a first command came (lockstep) or the clock started
         self._counts = dict(policy=0, fallback=0, shadow=0, limited=0, rejected=0)
+        # The counts as the finished trace's row has them (None while it runs): a late
+        # command after the last step is still counted by the gate, not in the row.
+        self.final_counts: dict | None = None
         self._rejected_at: collections.Counter = collections.Counter()
 
     async def serve(self) -> list[dict]:
@@ -306,6 +309,7 @@ class Plant:
         if index > 0:
             self.line.load(trace)
         self._counts = dict.fromkeys(self._counts, 0)
+        self.final_counts = None
         self._rejected_at = collections.Counter()
         self.records, self.trace_name = [], trace.name
         deadline = self.clock.deadline_s
@@ -342,6 +346,7 @@ class Plant:
         refused = collections.Counter(self.server.refusals.counts)
         refused.subtract(refused0)
         row = self._row(trace, wall, {k: v for k, v in refused.items() if v})
+        self.final_counts = dict(self._counts)
         row["interrupted"] = interrupted
         if self.log_dir is not None:
             self._write_logs(trace.name, row)

@@ -56,7 +56,7 @@ TRAINED_CONTROL_S = 1.0
 # field means (PPOConfig.from_dict: the default, or a late option's first value); a
 # config with another field is refused (its meaning is unknown to this runtime).
 _CONFIG_FIELDS = frozenset(
-    "gamma_s delta_s obs_matching history inflow_window_s inflow_source episode_s dt "
+    "machine gamma_s delta_s obs_matching history inflow_window_s inflow_source episode_s dt "
     "event_prob stop_prob mu_prod mu_box mu_partial zeta seed num_envs rollout_len "
     "num_minibatches update_epochs total_env_steps lr lr_end_frac adam_eps max_grad_norm "
     "gae_lambda discount clip_eps vf_coef ent_coef hidden_sizes init_log_std "
@@ -254,6 +254,37 @@ def read_payload(path: str) -> dict[str, Any]:
     return payload
 
 
+# The reference line's layout (packline/machines/reference.toml), the one this runtime
+# deploys: a frame of N_FEATURES, two lanes' inflow features summed by the prior.
+REFERENCE_LAYOUT = {
+    "n_lanes": 2,
+    "n_robots": 4,
+    "n_layers": 2,
+    "n_patterns": 2,
+    "slots_per_layer": 6,
+    "robot_layer": [0, 0, 1, 1],
+    "robot_pattern": [0, 1, 0, 1],
+}
+
+
+def _check_reference_layout(meta: dict[str, Any], path: str) -> None:
+    """Refuses a policy trained on a machine of another layout, naming the differences
+    (a file without a machine record is the reference's)."""
+    record = meta.get("machine")
+    if record is None:
+        return
+    layout = record.get("layout", {}) if isinstance(record, dict) else {}
+    diff = [
+        f"{k} {layout.get(k)} vs {v}" for k, v in REFERENCE_LAYOUT.items() if layout.get(k) != v
+    ]
+    if diff:
+        name = record.get("name") if isinstance(record, dict) else record
+        raise ValueError(
+            f"policy file {path!r} was trained on machine {name!r}, whose layout differs from "
+            f"the reference line's this runtime deploys: {'; '.join(diff)}"
+        )
+
+
 def _read_config(config: dict[str, Any], path: str) -> dict[str, Any]:
     """The training config with ``PPOConfig``'s defaults and legacy meanings.
 
@@ -385,6 +416,7 @@ class PolicyRuntime:
             norm = {k: raw_norm[k] for k in ("count", "mean", "m2")}
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"policy file {path!r} is damaged ({e!r})") from e
+        _check_reference_layout(meta, path)
         config = _read_config(raw_config, path)
         if not 0 < actor_dim <= obs_dim:
             raise ValueError(f"policy file {path!r}: actor_dim {actor_dim} for obs_dim {obs_dim}")

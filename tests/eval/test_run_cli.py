@@ -5,6 +5,7 @@ import json
 import pytest
 
 from eval import controller_specs as ec
+from eval import replay
 from eval import run as er
 from packline import env
 
@@ -47,7 +48,12 @@ def test_controller_specs():
     assert ec.parse("constant:0.15").name == "constant:0.15"
     with pytest.raises(ValueError, match="not a number"):
         ec.parse("constant:fast")
-    assert ec.parse("feedforward").delta_s == 8.0  # acts with the planned delay, as rl
+    # None: the machine's planned delay (8 s on the reference), as rl; the baseline's is 0
+    assert ec.parse("feedforward").delta_s is None
+    over = replay.controller_overrides(ec.parse("feedforward"), replay.ReplayOptions())
+    assert "delta_s" not in over and float(env.make_params(**over).delta_s) == 8.0
+    tray = replay.controller_overrides(ec.parse("counterff"), replay.ReplayOptions(machine="tray"))
+    assert float(env.make_params(**tray).delta_s) == 3.0
     with pytest.raises(ValueError, match="unknown controller"):
         ec.parse("pid")
     assert ec.parse("feedforward:3").name == "feedforward:3"
@@ -56,13 +62,13 @@ def test_controller_specs():
             ec.parse(bad)
     with pytest.raises(ValueError, match="not found"):
         ec.parse("rl:/no/such/policy.msgpack")
-    assert ec.parse("oracle").name == "oracle:8" and ec.parse("oracle:6").delta_s == 8.0
+    assert ec.parse("oracle").name == "oracle:8" and ec.parse("oracle:6").delta_s is None
     for bad in ("oracle:soon", "oracle:-1", "oracle:nan"):
         with pytest.raises(ValueError, match="oracle lead"):
             ec.parse(bad)
     assert ec.parse("oracle:6:0.999").name == "oracle:6:0.999"
     cff = ec.parse("counterff")
-    assert (cff.name, cff.kind, cff.delta_s) == ("counterff", "counterff", 8.0)
+    assert (cff.name, cff.kind, cff.delta_s) == ("counterff", "counterff", None)
     with pytest.raises(ValueError, match="unknown controller"):
         ec.parse("counterff:3")
     for bad in ("oracle:6:slow", "oracle:6:0", "oracle:8:nan"):

@@ -367,7 +367,10 @@ def test_refuses_non_finite_and_overflowing_parameters(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the shipped policies load without a warning
         for path in sorted((DATA / "policies").glob("*.msgpack")):
-            PolicyRuntime.load(path)
+            if path.stem in ("ppo_tray", "ppo_wide", "ppo_tall"):  # another machine's layout
+                assert "whose layout differs from the reference line's" in _refusal(path)
+            else:
+                PolicyRuntime.load(path)
 
 
 def test_a_missing_policy_file_is_refused_by_name(tmp_path):
