@@ -35,3 +35,17 @@ def test_bad_or_twice_given_files_are_refused(tmp_path):
     a = _run(tmp_path / "a.json", "a", [("t1", 0, 0, 0, 0.0, True)])
     with pytest.raises(SystemExit, match="given twice"):
         ecmp.main([a, a])
+
+
+def test_runs_of_two_machines_are_not_ranked_together(tmp_path):
+    a = _run(tmp_path / "a.json", "a", [("t1", 0, 0, 0, 0.0, True)])
+    b = tmp_path / "b.json"
+    doc = json.loads(open(a).read())
+    doc["scenarios"][0].update(controller="b", machine="tray")
+    b.write_text(json.dumps(doc))
+    with pytest.raises(SystemExit, match="a run of machine 'tray'"):
+        ecmp.main([a, str(b)])
+    with pytest.raises(SystemExit, match="not 'reference'"):
+        ecmp.main([str(b), "--machine", "reference"])
+    assert ecmp.main([str(b), "--machine", "tray"]) == 0
+    assert ecmp.main([a, "--machine", "nosuch"]) == 2

@@ -190,6 +190,8 @@ def test_constants_agree_with_the_trainer():
     fields = {f.name: f.default for f in dataclasses.fields(tc.PPOConfig)}
     assert rt._CONFIG_FIELDS == set(fields), "PPOConfig changed: teach packline.deploy.runtime"
     absent = {**fields, **tc._LATE_DEFAULTS}  # what PPOConfig.from_dict reads for a missing key
+    reference = tc.PPOConfig()  # the delays' default is the machine's: the reference's here
+    absent.update(gamma_s=reference.gamma_s, delta_s=reference.delta_s)
     for key, value in rt._CONFIG_DEFAULTS.items():
         assert list(value) == list(absent[key]) if key == "hidden_sizes" else value == absent[key]
     assert rt._LEGACY_VALUES == tc._LEGACY_VALUES
