@@ -45,6 +45,7 @@ from flax import struct
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from packline.machine import MachineError
 from train import checkpoint, distributed, losses, networks, policy, recordings
 from train.config import PPOConfig, add_config_args, config_from_args
 from train.logger import MetricsLogger
@@ -823,7 +824,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.resume is not None:
             meta, _ = checkpoint.read_checkpoint(args.resume)
             base = PPOConfig.from_dict(meta["config"])
-        config = config_from_args(args, base)
+        try:
+            config = config_from_args(args, base)
+        except MachineError as e:  # a bad machine file: its file, key and reason
+            parser.error(str(e))
         result = train(
             config,
             env=args.env,

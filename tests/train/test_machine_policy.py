@@ -11,6 +11,7 @@ import pytest
 from eval import controller_specs as ec
 from eval import replay
 from packline import env
+from packline.machine import MACHINES_DIR as MACHINES
 from train import ppo
 from train.config import PPOConfig, config_from_args
 from train.normalize import init_norm
@@ -73,3 +74,12 @@ def test_a_file_without_a_record_reads_as_the_reference(tmp_path):
     assert load_policy(path).machine == reference_record()
     shipped = load_policy(str(ec.shipped_policy_path()))
     assert shipped.machine["name"] == "reference"
+
+
+def test_train_refuses_a_bad_machine_file_by_name(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((MACHINES / "reference.toml").read_text().replace("pitch_m", "pitch_mm"))
+    with pytest.raises(SystemExit) as err:
+        ppo.main(["--machine", str(bad), "--out", str(tmp_path / "run")])
+    assert err.value.code == 2
+    assert "boxes.pitch_mm: wrong unit" in capsys.readouterr().err
