@@ -21,10 +21,8 @@ from flax import struct
 
 from packline.machine import load_machine
 
-# The reference machine's layout (packline/machines/reference.toml); every module reads
-# the layout of its own line from EnvConfig (n_lanes, n_robots, n_layers, n_patterns).
-N_ROBOTS = 4
-N_LANES = 2
+# Every module reads the layout of its own line from EnvConfig (LAYOUT_FIELDS).
+LAYOUT_FIELDS = ("n_lanes", "n_robots", "n_layers", "n_patterns")
 N_FEATURES = 10  # the reference's frame: 8 + one inflow feature per lane
 FRAME_FIXED = 8  # features of a frame besides the inflow features (6 values, 3 flags, - 1)
 INFLOW_SOURCES = ("counter", "vision")
@@ -86,7 +84,7 @@ class EnvConfig:
     warmup_array: bool = False
 
     def __post_init__(self):
-        for name in ("n_lanes", "n_robots", "n_layers", "n_patterns"):
+        for name in LAYOUT_FIELDS:
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
         if self.inflow_source not in INFLOW_SOURCES:
@@ -321,7 +319,6 @@ _FLOAT_FIELDS = dict(
 )
 _INT_FIELDS = ("robot_pattern", "robot_layer", "slots_per_layer")
 _ARRAY_FIELDS = ("robot_x", "robot_pattern", "robot_layer")
-LAYOUT_FIELDS = ("n_lanes", "n_robots", "n_layers", "n_patterns")
 
 
 def machine_config(machine, cfg: EnvConfig | None = None) -> EnvConfig:

@@ -263,6 +263,13 @@ class Machine:
         )
 
 
+def layout_difference(layout: dict[str, Any], machine: str | os.PathLike | Machine) -> str:
+    """How ``layout`` (a :meth:`Machine.layout`, as a policy file records it) differs
+    from ``machine``'s: "k theirs vs mine; ..." ("" when it does not)."""
+    theirs = load_machine(machine).layout()
+    return "; ".join(f"{k} {layout.get(k)} vs {v}" for k, v in theirs.items() if layout.get(k) != v)
+
+
 def machine_names() -> list[str]:
     """The machines shipped with the package (``packline/machines/*.toml``)."""
     return sorted(p.stem for p in MACHINES_DIR.glob("*.toml"))

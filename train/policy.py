@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
-from packline.machine import Machine, load_machine
+from packline.machine import Machine, layout_difference, load_machine
 from train import checkpoint, networks
 from train.config import PPOConfig
 from train.normalize import RunningNorm, normalize
@@ -141,20 +141,13 @@ def machine_record(config: PPOConfig) -> dict[str, Any] | None:
     return None if record == reference_record() else record
 
 
-def layout_difference(record: dict[str, Any], machine: str | Machine) -> str:
-    """How the layout of a machine record (``Policy.machine``) differs from ``machine``'s
-    ("" if it does not)."""
-    mine, theirs = record["layout"], load_machine(machine).layout()
-    return "; ".join(f"{k} {mine.get(k)} vs {v}" for k, v in theirs.items() if mine.get(k) != v)
-
-
 def check_machine(record: dict[str, Any], machine: str | Machine, what: str = "policy") -> None:
     """Refuse a policy (its machine record) of another layout than ``machine``'s.
 
     Raises:
         ValueError: naming both machines and every difference of their layouts.
     """
-    diff = layout_difference(record, machine)
+    diff = layout_difference(record["layout"], machine)
     if diff:
         name = load_machine(machine).name
         raise ValueError(
@@ -170,7 +163,7 @@ def make_policy(
 
     ``record`` is a file's machine record; None: the record of ``config.machine``.
     """
-    if record is None and config.machine != "reference":
+    if record is None:
         record = machine_record(config)
     return Policy(
         params=params,

@@ -31,6 +31,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from packline.machine import layout_difference
+
 FORMAT = "packline.policy"  # train.policy.FORMAT
 FORMAT_VERSION = 1  # train.policy.FORMAT_VERSION
 N_FEATURES = 10  # packline.config.N_FEATURES: one observation frame
@@ -254,19 +256,6 @@ def read_payload(path: str) -> dict[str, Any]:
     return payload
 
 
-# The reference line's layout (packline/machines/reference.toml), the one this runtime
-# deploys: a frame of N_FEATURES, two lanes' inflow features summed by the prior.
-REFERENCE_LAYOUT = {
-    "n_lanes": 2,
-    "n_robots": 4,
-    "n_layers": 2,
-    "n_patterns": 2,
-    "slots_per_layer": 6,
-    "robot_layer": [0, 0, 1, 1],
-    "robot_pattern": [0, 1, 0, 1],
-}
-
-
 def _check_reference_layout(meta: dict[str, Any], path: str) -> None:
     """Refuses a policy trained on a machine of another layout, naming the differences
     (a file without a machine record is the reference's)."""
@@ -274,14 +263,12 @@ def _check_reference_layout(meta: dict[str, Any], path: str) -> None:
     if record is None:
         return
     layout = record.get("layout", {}) if isinstance(record, dict) else {}
-    diff = [
-        f"{k} {layout.get(k)} vs {v}" for k, v in REFERENCE_LAYOUT.items() if layout.get(k) != v
-    ]
+    diff = layout_difference(layout, "reference")  # the layout this runtime deploys
     if diff:
         name = record.get("name") if isinstance(record, dict) else record
         raise ValueError(
             f"policy file {path!r} was trained on machine {name!r}, whose layout differs from "
-            f"the reference line's this runtime deploys: {'; '.join(diff)}"
+            f"the reference line's this runtime deploys: {diff}"
         )
 
 
