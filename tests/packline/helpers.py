@@ -49,6 +49,33 @@ def run(params, key, kind: str, n, speed=0.142):
     return jax.lax.fori_loop(0, jnp.asarray(n, jnp.int32), body, state)
 
 
+@jax.jit
+def per_tick(key, params, actions):
+    """Reset, then one ``env.step`` per action (a tick each with ``control_s = dt``).
+
+    Returns:
+        (state, per step): the final state and a dict of each step's conservation
+        residuals (``products``, ``boxes``, ``infeed``: int32 [n, 2]) and counters
+        (``detected`` [n, 2], ``box_overflow`` [n], ``overflow_lost`` [n, 2]).
+    """
+    state = env.reset(key, params)
+
+    def body(s, a):
+        s, *_ = env.step(s, a, params)
+        p, b = env.balance(s)
+        c = s.counters
+        return s, dict(
+            products=p,
+            boxes=b,
+            infeed=env.infeed_balance(s),
+            detected=c.detected,
+            box_overflow=c.box_overflow,
+            overflow_lost=c.overflow_lost,
+        )
+
+    return jax.lax.scan(body, state, actions)
+
+
 def summary(state) -> dict:
     out = {}
     for k, v in mt.summary(state.counters).items():

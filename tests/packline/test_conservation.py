@@ -11,22 +11,10 @@ from packline import env
 from packline import metrics as mt
 from packline import scenarios as sc
 from packline.config import EnvConfig
-from tests.packline.helpers import trace_params
+from tests.packline.helpers import per_tick, trace_params
 
 # One control step per tick, so the state is inspected after every tick.
 TICK_CFG = EnvConfig(control_s=0.05, max_delay_steps=24, inflow_window_s=10.0, warmup_s=30.0)
-
-
-@jax.jit
-def _per_tick(key, params, actions):
-    state = env.reset(key, params)
-
-    def body(s, a):
-        s, *_ = env.step(s, a, params)
-        p, b = env.balance(s)
-        return s, (p, b, s.counters.detected, s.counters.box_overflow, s.counters.overflow_lost)
-
-    return jax.lax.scan(body, state, actions)
 
 
 @pytest.mark.parametrize("pattern", ["random", "stop", "full", "flip"])
@@ -43,7 +31,9 @@ def test_conservation_every_tick(pattern):
             actions = jnp.ones((n,))
         else:
             actions = jnp.where(jnp.arange(n) // 40 % 2 == 0, -1.0, 1.0)
-        _, (p, b, detected, box_over, prod_over) = _per_tick(key, params, actions)
+        _, out = per_tick(key, params, actions)
+        p, b, detected = out["products"], out["boxes"], out["detected"]
+        box_over, prod_over = out["box_overflow"], out["overflow_lost"]
         assert p.dtype == jnp.int32 and b.dtype == jnp.int32
         np.testing.assert_array_equal(np.asarray(p), 0)
         np.testing.assert_array_equal(np.asarray(b), 0)

@@ -19,6 +19,7 @@ from packline import robots as rbt
 from packline.config import EnvConfig, machine_config
 from packline.machine import load_machine
 from packline.timing import ticks
+from tests.packline.helpers import per_tick
 
 MACHINES = ["tray", "wide", "tall"]
 SHORT = EnvConfig(warmup_s=10.0, history=5)
@@ -99,23 +100,12 @@ def test_vmap_equals_loop_and_the_observation_counts_each_lane(params, compiled)
     assert float(ff) == pytest.approx(float(env.clipped_action_of_speed(speed, params)), abs=1e-5)
 
 
-@jax.jit
-def _per_tick(key, params, actions):
-    state = env.reset(key, params)
-
-    def body(s, a):
-        s, *_ = env.step(s, a, params)
-        p, b = env.balance(s)
-        return s, (p, b, env.infeed_balance(s), s.counters.detected)
-
-    return jax.lax.scan(body, state, actions)
-
-
 def test_conservation_every_tick_and_tag(name):
     params = env.make_params(TICK, machine=name, gamma_s=1.0, delta_s=0.0)
     n = 1600  # 80 s of ticks, the belt's speed random from tick to tick
     actions = jax.random.uniform(jax.random.PRNGKey(5), (n,), minval=-1, maxval=1)
-    s, (p, b, infeed, detected) = _per_tick(jax.random.PRNGKey(3), params, actions)
+    s, out = per_tick(jax.random.PRNGKey(3), params, actions)
+    p, b, infeed, detected = out["products"], out["boxes"], out["infeed"], out["detected"]
     np.testing.assert_array_equal(np.asarray(p), 0)
     np.testing.assert_array_equal(np.asarray(b), 0)
     np.testing.assert_array_equal(np.asarray(infeed), 0)
