@@ -1,13 +1,16 @@
 """Virtual commissioning: the policy's controller against the plant, two processes, OPC UA.
 
 Usage:
-    python -m eval.commission --policy P [--suite validation | --trace FILE ...]
-        [--deadline S|none] [--fallback counterff|baseline] [--shadow] [--log DIR]
+    python -m eval.commission [--machine NAME_OR_FILE] [--policy P]
+        [--suite validation | --trace FILE ...] [--deadline S|none]
+        [--fallback counterff|baseline] [--shadow] [--log DIR]
         [--json OUT] [--against RUN.json] [--timeout S] [--live-port PORT] [--no-checks]
 
 For the traces it starts ``python -m packline.deploy plant`` (lockstep, a secured
 endpoint, fresh certificates and a random password in a temporary folder) and
-``python -m packline.deploy controller`` with the policy, waits for the plant to
+``python -m packline.deploy controller`` with the policy (by default the one shipped
+for ``--machine``: ``ppo_default.msgpack`` on the reference, ``ppo_NAME.msgpack`` on
+another shipped machine), waits for the plant to
 replay every trace, and prints Table I of the run (``eval.run``'s format) and, per
 trace, who commanded how many steps, the rejected commands and refused requests,
 the round trip and the conservation of products. ``--against`` compares with an
@@ -33,6 +36,7 @@ import time
 from pathlib import Path
 
 from eval import tables
+from eval.cli import add_machine_arg
 from packline.deploy import address_space as asp
 from packline.deploy import local
 from packline.deploy import security as sec
@@ -42,7 +46,8 @@ def plant_argv(args, endpoint: str, creds: local.Credentials, log: Path) -> list
     """The plant's command line for ``args``."""
     argv = [sys.executable, "-m", "packline.deploy", "plant", "--endpoint", endpoint,
             "--users", str(creds.users), "--cert-dir", str(creds.cert_dir), "--log", str(log),
-            "--deadline", args.deadline, "--fallback", args.fallback]  # fmt: skip
+            "--deadline", args.deadline, "--fallback", args.fallback,
+            "--machine", args.machine]  # fmt: skip
     if args.live_port is not None:
         argv += ["--live-port", str(args.live_port)]
     return argv + (["--trace", *args.trace] if args.trace else ["--suite", args.suite])
@@ -187,7 +192,7 @@ def _trace_names(args) -> list[str]:
 
     if args.trace:
         return [Path(t).stem for t in args.trace]
-    return [p.stem for p in tr.suite_trace_paths(args.suite)]
+    return [p.stem for p in tr.suite_trace_paths(args.suite, args.machine_name)]
 
 
 def rows_with_checks(rows: list[dict]) -> list[dict]:
@@ -237,7 +242,12 @@ def compare(rows: list[dict], reference: dict) -> tuple[str, bool]:
 def parser() -> argparse.ArgumentParser:
     doc = __doc__.split("\n")[0]
     p = argparse.ArgumentParser(prog="python -m eval.commission", description=doc)
-    p.add_argument("--policy", default=str(local.shipped_policy()), help="policy file")
+    add_machine_arg(p)
+    p.add_argument(
+        "--policy",
+        help="policy file (default: the policy shipped for --machine, ppo_default.msgpack on "
+        "the reference)",
+    )
     p.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (default: the suite)")
     p.add_argument("--suite", default="validation", help="packaged traces (default validation)")
     p.add_argument("--deadline", default="1", help="plant's command deadline, s, or none")
@@ -252,8 +262,34 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def resolve(args) -> None:
+    """Checks ``--machine`` and fills in its name and, without ``--policy``, its policy.
+
+    Raises:
+        ValueError: a bad machine file, a machine without a shipped policy, or a policy
+            whose layout is not the machine's (named with the difference).
+    """
+    from eval.controller_specs import shipped_policy_path
+    from packline.deploy.runtime import PolicyRuntime
+    from packline.machine import load_machine
+
+    m = load_machine(args.machine)
+    args.machine_name = m.name
+    if args.policy is None:
+        path = shipped_policy_path(m.name)
+        if not path.is_file():
+            raise ValueError(f"no policy is shipped for machine {m.name!r}: give --policy")
+        args.policy = str(path)
+    PolicyRuntime.load(args.policy).check_layout(m.record())
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    try:
+        resolve(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="commission-") as tmp:
         try:
@@ -264,7 +300,8 @@ def main(argv=None) -> int:
             return 1
     summary = tables.summarise(rows)
     shadow = ", shadow" if args.shadow else ""
-    title = (f"commission {Path(args.policy).name} over OPC UA (lockstep, deadline "
+    on = "" if args.machine_name == "reference" else f" on machine {args.machine_name}"
+    title = (f"commission {Path(args.policy).name}{on} over OPC UA (lockstep, deadline "
              f"{args.deadline} s, fallback {args.fallback}{shadow})")  # fmt: skip
     print(tables.format_table(rows, summary, title))
     print(commission_table(rows))

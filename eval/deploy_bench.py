@@ -64,7 +64,7 @@ def _backends(policy_path: str, folder: str) -> tuple[dict[str, Callable], int]:
     from train.policy import load_policy
 
     runtime = PolicyRuntime.load(policy_path)
-    params = make_params(**runtime.training)
+    params = make_params(machine=runtime.machine["name"], **runtime.training)  # its machine
     prior = prior_constants(params)
     model = export_onnx(policy_path, Path(folder) / "policy.onnx", prior)
     options = ort.SessionOptions()

@@ -266,8 +266,14 @@ class Machine:
 def layout_difference(layout: dict[str, Any], machine: str | os.PathLike | Machine) -> str:
     """How ``layout`` (a :meth:`Machine.layout`, as a policy file records it) differs
     from ``machine``'s: "k theirs vs mine; ..." ("" when it does not)."""
-    theirs = load_machine(machine).layout()
-    return "; ".join(f"{k} {layout.get(k)} vs {v}" for k, v in theirs.items() if layout.get(k) != v)
+    return compare_layouts(layout, load_machine(machine).layout())
+
+
+def compare_layouts(layout: dict[str, Any], other: dict[str, Any]) -> str:
+    """How ``layout`` differs from ``other`` (both :meth:`Machine.layout` dicts, as a policy
+    file records them or a plant publishes them): "k layout's vs other's; ..." ("" when
+    it does not)."""
+    return "; ".join(f"{k} {layout.get(k)} vs {v}" for k, v in other.items() if layout.get(k) != v)
 
 
 def machine_names() -> list[str]:

@@ -1,9 +1,11 @@
 """Exports a policy file to ONNX: ``python -m train.export POLICY --onnx OUT.onnx``.
 
 The graph is the runtime's function (``packline.deploy.runtime``): raw observation
-float32 [N, D] in (N dynamic), the normaliser, the actor MLP, the feed-forward prior
-(the machine's constants as initialisers) and the clip to [-1, 1], action float32 [N]
-out.
+float32 [N, D] in (N dynamic; D = history x the machine's features a frame, 8 and one
+per lane: 300 on the reference, 270 on tray), the normaliser, the actor MLP, the
+feed-forward prior (the machine's constants as initialisers; one inflow feature per
+lane) and the clip to [-1, 1], action float32 [N] out. The model's metadata records
+the policy's machine (``machine``: name, layout and the parsed file's sha256).
 
 Written with onnx's helper API from the runtime's numpy weights, not with jax2onnx:
 jax2onnx 0.17.1 (the newest on the index) would downgrade orbax-checkpoint 0.12.13 to
@@ -25,7 +27,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from packline.deploy.runtime import N_FEATURES, PolicyRuntime, PriorConstants, PriorF32
+from packline.deploy.runtime import PolicyRuntime, PriorConstants, PriorF32
 
 OPSET = 17  # onnxruntime 1.32 runs opsets 7-23
 IR_VERSION = 8
@@ -73,9 +75,9 @@ def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
     one, half = g.const("one", 1.0), g.const("half", 0.5)
     hi = g.const("prior_inflow_hi", c.inflow_hi)
     lanes = []
-    for lane in (0, 1):
-        first = c.newest - (frames - 1) * N_FEATURES + 2 + lane
-        columns = [first + i * N_FEATURES for i in range(frames)]
+    for lane in range(c.n_lanes):
+        first = c.newest - (frames - 1) * c.n_features + 2 + lane
+        columns = [first + i * c.n_features for i in range(frames)]
         index = g.index(f"prior_lane{lane}_index", columns)
         x = g.op("Gather", obs, index, out=f"inflow{lane}_feature", axis=1)
         if frames > 1:
@@ -83,9 +85,9 @@ def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
         x = g.op("Add", x, one, out=f"inflow{lane}_plus1")
         x = g.op("Mul", x, half, out=f"inflow{lane}_half")
         lanes.append(g.op("Mul", x, hi, out=f"inflow{lane}_per_min"))
-    x = g.op("Add", *lanes, out="inflow_per_min")
+    x = _lane_sum(g, lanes)
     x = g.op("Div", x, g.const("sixty", 60.0), out="inflow_per_s")
-    x = g.op("Div", x, g.const("prior_slots_per_box", c.slots2), out="boxes_per_s")
+    x = g.op("Div", x, g.const("prior_slots_per_box", c.slots_per_box), out="boxes_per_s")
     x = g.op("Mul", x, g.const("prior_box_pitch", c.box_pitch), out="matched_speed")
     v_min = g.const("prior_v_min", c.v_min)
     x = g.op("Clip", x, v_min, g.const("prior_v_max", c.v_max), out="held_speed")
@@ -93,6 +95,16 @@ def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
     x = g.op("Mul", g.const("two", 2.0), x, out="speed_above_min_x2")
     x = g.op("Div", x, g.const("prior_v_span", c.span), out="prior_plus1")
     return g.op("Sub", x, one, out="prior_action")
+
+
+def _lane_sum(g: _Graph, lanes: list[str]) -> str:
+    """The lanes' products/min added lane by lane (the runtime's order) -> ``inflow_per_min``."""
+    if len(lanes) == 1:
+        return g.op("Identity", lanes[0], out="inflow_per_min")
+    x = lanes[0]
+    for i, lane in enumerate(lanes[1:], start=2):
+        x = g.op("Add", x, lane, out="inflow_per_min" if i == len(lanes) else f"inflow_sum{i}")
+    return x
 
 
 def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.ModelProto:
@@ -124,6 +136,7 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
         "ff_prior": json.dumps(policy.ff_prior),
         "prior_frames": json.dumps(policy.prior_frames),
         "prior": json.dumps(prior.to_dict() if policy.ff_prior else None, sort_keys=True),
+        "machine": json.dumps(policy.machine, sort_keys=True),
     }
     helper.set_model_props(model, meta)
     onnx.checker.check_model(model, full_check=True)
@@ -131,11 +144,31 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
 
 
 def default_prior(policy: PolicyRuntime) -> PriorConstants:
-    """The reference machine's prior constants, with the policy's training options."""
+    """The prior constants of the policy's machine (a shipped machine's name), with its
+    training options.
+
+    Raises:
+        ValueError: the policy's machine is not a shipped one, or not the shipped file
+            of its name (give ``--prior``).
+    """
     from packline.config import make_params
     from packline.deploy.spec import prior_constants
+    from packline.machine import MachineError, load_machine
 
-    return prior_constants(make_params(**policy.training))
+    name, digest = policy.machine["name"], policy.machine["sha256"]
+    give = "give its prior constants (--prior, the 'prior' of its plant's observation spec)"
+    try:
+        machine = load_machine(name)
+    except MachineError:
+        raise ValueError(
+            f"policy {policy.path!r} was trained on machine {name!r}, not a shipped one: {give}"
+        ) from None
+    if machine.digest() != digest:
+        raise ValueError(
+            f"policy {policy.path!r} was trained on a machine {name!r} of sha256 {digest[:12]}, "
+            f"not the shipped file's ({machine.digest()[:12]}): {give}"
+        )
+    return prior_constants(make_params(machine=machine, **policy.training))
 
 
 def export_onnx(
@@ -146,8 +179,8 @@ def export_onnx(
     Args:
         policy_path: a policy file (``train.policy.save_policy``).
         out_path: the .onnx file to write (its folder is created).
-        prior: the machine's constants of the feed-forward prior; by default the
-            reference machine's (``default_prior``). Unused without ``ff_prior``.
+        prior: the machine's constants of the feed-forward prior; by default those of
+            the policy's machine (``default_prior``). Unused without ``ff_prior``.
 
     Returns:
         ``out_path`` as a Path.
@@ -180,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         "--prior",
         metavar="JSON",
         help="the machine's prior constants as a JSON file (PriorConstants.to_dict(), e.g. the "
-        "'prior' of packline.deploy.spec.observation_spec); default: the reference machine",
+        "'prior' of packline.deploy.spec.observation_spec); default: the policy's machine "
+        "(the one its file records; the reference without a record)",
     )
     args = parser.parse_args(argv)
     try:

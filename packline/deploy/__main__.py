@@ -1,7 +1,8 @@
 """Command line of the deployment: the virtual plant, the controller, users, certificates.
 
 Usage:
-    python -m packline.deploy plant (--trace T ... | --suite NAME) [--endpoint URL]
+    python -m packline.deploy plant (--trace T ... | --suite NAME) [--machine NAME_OR_FILE]
+        [--endpoint URL]
         [--clock lockstep|realtime[:FACTOR]] [--deadline S|none] [--first-deadline S|none]
         [--fallback counterff|baseline] [--limit-accel] [--users FILE] [--cert-dir DIR]
         [--trust-dir DIR] [--log DIR] [--wait-for-controller] [--lease-steps N]
@@ -15,9 +16,10 @@ Passwords come from a file or the environment variable PACKLINE_OPCUA_PASSWORD,
 never from the command line. Only ``plant`` imports JAX.
 
 Exit codes of ``controller``: 0 stopped or the plant completed; 2 a bad argument or
-input file (a missing or damaged policy, no password); 3 the plant's observation
-is not the policy's; 4 the plant refused the user (credentials, or an observer);
-5 the plant does not trust the controller's certificate.
+input file (a missing or damaged policy, no password); 3 the plant's layout (its
+machine's lanes, robots, layers, patterns) or observation is not the policy's; 4 the
+plant refused the user (credentials, or an observer); 5 the plant does not trust the
+controller's certificate.
 """
 
 from __future__ import annotations
@@ -73,7 +75,14 @@ def _plant_args(sub) -> None:
     p = sub.add_parser("plant", help="serve the simulator as an OPC UA machine", allow_abbrev=False)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--trace", nargs="+", metavar="FILE", help="CSV traces (time_s,lane)")
-    src.add_argument("--suite", help="a packaged trace set: validation or stoppages")
+    src.add_argument("--suite", help="a packaged trace set of the machine: validation or stoppages")
+    p.add_argument(
+        "--machine",
+        default="reference",
+        metavar="NAME_OR_FILE",
+        help="machine file (TOML) or a shipped machine (reference, tray, wide, tall) the plant "
+        "simulates and publishes (Layout nodes); default reference (docs/machines.md)",
+    )
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
     p.add_argument("--clock", type=_clock, default=None, help="lockstep | realtime[:FACTOR]")
     p.add_argument(
@@ -116,9 +125,13 @@ def _plant_args(sub) -> None:
         default=None,
         help="serve the read-only live view on http://127.0.0.1:PORT/ (default: none)",
     )
-    p.add_argument("--gamma", type=float, default=1.0, help="control delay [s]")
-    p.add_argument("--delta", type=float, default=8.0, help="planned delay [s]")
-    p.add_argument("--history", type=int, default=30, help="observation frames")
+    p.add_argument(
+        "--gamma", type=float, help="control delay [s] (default: the machine's; 1 on reference)"
+    )
+    p.add_argument(
+        "--delta", type=float, help="planned delay [s] (default: the machine's; 8 on reference)"
+    )
+    p.add_argument("--history", type=int, help="observation frames (default: the machine's, 30)")
     p.add_argument("--inflow-source", choices=("counter", "vision"), default="counter")
     p.add_argument("--no-obs-matching", action="store_true")
     p.add_argument("--dt", type=float, default=0.05)
@@ -175,11 +188,16 @@ def _plant(args) -> int:
     from packline import traces as tr
     from packline.deploy.plant import ClockOptions, Line, MachineOptions, Plant, run_plant
     from packline.deploy.server import Security
+    from packline.machine import load_machine
 
-    try:
-        traces = [tr.load_trace(t) for t in args.trace] if args.trace else tr.load_suite(args.suite)
+    try:  # a bad machine file, trace or users file: its message, no traceback
+        m = load_machine(args.machine)
+        if args.trace:
+            traces = [tr.load_trace(t, m.n_lanes) for t in args.trace]
+        else:
+            traces = tr.load_suite(args.suite, m.name, m.n_lanes)
         users = sec.read_users(args.users) if args.users else {}
-    except ValueError as err:
+    except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     cert = None
@@ -190,10 +208,11 @@ def _plant(args) -> int:
         dt=args.dt, warmup_s=args.warmup, history=args.history, gamma_s=args.gamma,
         delta_s=args.delta, obs_matching=not args.no_obs_matching,
         inflow_source=args.inflow_source, seed=args.seed, fallback=args.fallback,
+        machine=args.machine,
     )  # fmt: skip
     clock = ClockOptions(args.clock, args.deadline, args.first_deadline, args.limit_accel,
                          args.linger, args.wait_for_controller, args.lease_steps)  # fmt: skip
-    longest = max(max(int((t.lanes == ln).sum()) for ln in (0, 1)) for t in traces)
+    longest = max(max(int((t.lanes == ln).sum()) for ln in range(m.n_lanes)) for t in traces)
     line = Line(machine, ts.trace_capacity(longest))
     log = Path(args.log) if args.log else None
     plant = Plant(line, traces, args.endpoint, security, clock, log, args.live_port)

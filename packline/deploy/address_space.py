@@ -8,7 +8,9 @@ through :class:`TypedVariable`, which refuses a value of another type instead of
 coercing it (asyncua itself only logs a refused write).
 
 :data:`VARIABLES` is the table of fixed variables (``docs/deploy.md`` shows it);
-the observation spec's typed nodes follow the spec dict (:func:`spec_variables`).
+the observation spec's typed nodes follow the spec dict (:func:`spec_variables`), and
+the machine's layout (its machine file's name, lanes, robots, layers, patterns and
+hash) is published under ``Layout`` (:data:`LAYOUT`, :func:`layout_variables`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from typing import Any
 
 import numpy as np
 from asyncua import Server, ua
+
+from packline.machine import load_machine
 
 NAMESPACE = "urn:packline:plant"
 MACHINE = "PackagingLine"
@@ -139,6 +143,28 @@ VARIABLES: tuple[VarDef, ...] = (
            "the observation spec as JSON (packline.deploy.spec.observation_spec)"),
 )  # fmt: skip
 
+# The machine's layout (packline.machine.Machine.record), written once: node path, type,
+# unit, the record's key (under "layout" but for name and sha256), meaning. The robot
+# arrays have one entry a robot.
+LAYOUT: tuple[tuple[str, ua.VariantType, Unit, str, str], ...] = (
+    ("Layout/MachineName", VT.String, TEXT, "name",
+     "the machine file's name (a shipped one: packline/machines/NAME.toml)"),
+    ("Layout/MachineSha256", VT.String, TEXT, "sha256",
+     "sha256 of the parsed machine file (its values, not its bytes)"),
+    ("Layout/Lanes", VT.Int32, ONE, "n_lanes",
+     "product lanes: one inflow feature each in a frame, lane 0 first"),
+    ("Layout/Robots", VT.Int32, ONE, "n_robots", "robots along the product belt"),
+    ("Layout/Layers", VT.Int32, ONE, "n_layers", "layers of a box"),
+    ("Layout/Patterns", VT.Int32, ONE, "n_patterns", "box patterns (box n takes n mod P)"),
+    ("Layout/SlotsPerLayer", VT.Int32, PIECE, "slots_per_layer", "slots of a box layer"),
+    ("Layout/RobotLayer", VT.Int32, ONE, "robot_layer",
+     "the layer each robot fills, in the order of x (0: bottom)"),
+    ("Layout/RobotPattern", VT.Int32, ONE, "robot_pattern",
+     "the box pattern each robot serves, in the order of x"),
+    ("Layout/Json", VT.String, TEXT, "",
+     "the machine record as JSON: name, layout, sha256 (a controller compares its policy's)"),
+)  # fmt: skip
+
 # Methods under Control: name -> meaning (inputs Step: Int64, Speed: Double m/s).
 METHODS = {
     "SetMachSpeed": "command the box belt speed for step Step (executes gamma + delta later)",
@@ -189,6 +215,22 @@ def spec_variables(spec: dict, prefix: str = "Control/ObservationSpec") -> list[
         vtype, length = _spec_vtype(value)
         unit = _SPEC_UNITS.get(key, TEXT if vtype == VT.String else ONE)
         out.append((VarDef(path, vtype, unit, f"observation spec: {key}", length), value))
+    return out
+
+
+def layout_variables(record: dict) -> list[tuple]:
+    """(VarDef, value) of every ``Layout`` node of a machine record (name, layout, sha256)."""
+    import json
+
+    layout = record["layout"]
+    out = []
+    for path, vtype, unit, key, meaning in LAYOUT:
+        if not key:
+            value = json.dumps(record, sort_keys=True)
+        else:
+            value = record[key] if key in ("name", "sha256") else layout[key]
+        length = len(value) if isinstance(value, list) else None
+        out.append((VarDef(path, vtype, unit, meaning, length), value))
     return out
 
 
@@ -307,9 +349,13 @@ def _arguments() -> list[ua.Argument]:
 
 
 async def build(
-    server: Server, obs_dim: int, spec: dict, methods: dict[str, MethodHandler]
+    server: Server,
+    obs_dim: int,
+    spec: dict,
+    methods: dict[str, MethodHandler],
+    record: dict | None = None,
 ) -> MachineNodes:
-    """Add the machine object to ``server``: variables, spec nodes and methods.
+    """Add the machine object to ``server``: variables, spec and layout nodes, methods.
 
     Args:
         server: an initialised asyncua server.
@@ -318,12 +364,16 @@ async def build(
         methods: a handler for each name of :data:`METHODS` and
             :data:`CONTROL_METHODS`, called with the parent's NodeId and the input
             Variants.
+        record: the machine's record (``packline.machine.Machine.record``), written
+            once into the ``Layout`` nodes; None: the reference line's.
 
     Returns:
-        The typed variables by path (the spec's included, already written).
+        The typed variables by path (the spec's and the layout's included, already
+        written).
     """
     import json
 
+    record = load_machine().record() if record is None else record
     ns = await server.register_namespace(NAMESPACE)
     machine = await server.nodes.objects.add_object(ua.NodeId(MACHINE, ns), MACHINE)
     cache: dict = {}
@@ -332,7 +382,7 @@ async def build(
     for d in fixed:
         value = json.dumps(spec, sort_keys=True) if d.path.endswith("/Json") else _initial(d)
         out[d.path] = await _add_variable(server, machine, ns, d, value, cache)
-    for d, value in spec_variables(spec):
+    for d, value in spec_variables(spec) + layout_variables(record):
         out[d.path] = await _add_variable(server, machine, ns, d, value, cache)
     control = await _folder(server, machine, ns, "Control", cache)
     for name in METHODS:
@@ -361,4 +411,8 @@ def markdown_table() -> str:
                     f"{meaning} |")  # fmt: skip
     for name, meaning in CONTROL_METHODS.items():
         rows.append(f"| `Control/{name}()` | method (no inputs) | C62 | {meaning} |")
+    for path, vtype, unit, key, meaning in LAYOUT:
+        kind = vtype.name + ("[n_robots]" if key.startswith("robot_") else "")
+        shown = f"{unit.code} ({unit.display})" if unit.display else unit.code
+        rows.append(f"| `{path}` | {kind} | {shown} | {meaning} |")
     return "\n".join(rows)

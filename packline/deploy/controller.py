@@ -1,7 +1,9 @@
 """The line controller: a policy beside the machine, over OPC UA, without JAX.
 
-It connects to the plant, reads the observation spec and refuses a policy trained
-on another observation (``PolicyRuntime.check_spec``), subscribes to the control
+It connects to the plant, reads the machine's layout (``Layout/Json``) and the
+observation spec, and refuses a plant of another layout than the policy's
+(``PolicyRuntime.check_layout``, naming the difference) or a policy trained on
+another observation (``PolicyRuntime.check_spec``), subscribes to the control
 step and the observation (paired by their common SourceTimestamp), computes each
 action with the numpy runtime and calls ``SetMachSpeed(step, speed)``; with
 ``shadow`` it calls ``ReportShadowSpeed`` instead, which the plant logs and never
@@ -39,7 +41,7 @@ PACKML_COMPLETE = 17
 
 
 class SpecMismatch(RuntimeError):
-    """The plant's observation is not the policy's: the controller must not run."""
+    """The plant's layout or observation is not the policy's: the controller must not run."""
 
 
 class AccessDenied(RuntimeError):
@@ -127,7 +129,7 @@ class Controller:
 
     Args:
         runtime: a ``packline.deploy.runtime.PolicyRuntime`` (or anything with
-            ``check_spec(spec)`` and ``act(obs, prior) -> float``).
+            ``check_layout(record)``, ``check_spec(spec)`` and ``act(obs, prior) -> float``).
         options: endpoint, identity, shadow mode.
         out: where the per-step log lines go.
     """
@@ -150,7 +152,7 @@ class Controller:
         """Serve the plant, reconnecting with exponential backoff when it goes away.
 
         Raises:
-            SpecMismatch: the plant's observation spec does not match the policy.
+            SpecMismatch: the plant's layout or observation spec does not match the policy.
             AccessDenied: the plant refused the identity (bad credentials, or an
                 observer, who may not command).
             CertificateRefused: the plant does not trust the certificate.
@@ -242,16 +244,18 @@ class Controller:
                 await client.disconnect()
 
     async def _check_spec(self, client: Client, ns: int):
-        """The plant's prior constants, after the runtime accepted its spec."""
+        """The plant's prior constants, after the runtime accepted its layout and spec."""
         from packline.deploy.runtime import PriorConstants
 
+        record = await plant_machine(client, ns)
         text = await client.get_node(asp.node_id(ns, "Control/ObservationSpec/Json")).read_value()
         spec = json.loads(text)
         try:
+            self.runtime.check_layout(record)
             self.runtime.check_spec(spec)
         except ValueError as err:
             raise SpecMismatch(str(err)) from None
-        self.spec = spec
+        self.machine, self.spec = record, spec
         return PriorConstants.from_dict(spec["prior"])
 
     async def _serve(self, client, ns, prior, queue, handler, lost) -> bool:
@@ -328,6 +332,18 @@ class Controller:
             self.rejected += 1
             return f"rejected:{type(err).__name__}"
         return status
+
+
+async def plant_machine(client: Client, ns: int) -> dict:
+    """The machine record a plant publishes (``Layout/Json``: name, layout, sha256); a
+    plant without the node (one before machines) serves the reference line."""
+    try:
+        text = await client.get_node(asp.node_id(ns, "Layout/Json")).read_value()
+    except ua.uaerrors.BadNodeIdUnknown:
+        from packline.machine import load_machine
+
+        return load_machine().record()
+    return json.loads(text)
 
 
 def _immediate() -> ua.CreateSubscriptionParameters:

@@ -35,10 +35,11 @@ from packline import controllers as pc
 from packline import delays, env
 from packline import metrics as mt
 from packline import trace_scenario as ts
-from packline.config import EnvConfig
+from packline.config import EnvConfig, machine_config
 from packline.deploy import spec as dspec
 from packline.deploy.safety import Answer, Source, SpeedLimits, limit_accel
 from packline.deploy.server import PACKML_COMPLETE, PACKML_EXECUTE, PlantServer, Security
+from packline.machine import DEFAULT_MACHINE, load_machine
 from packline.timing import ticks
 
 _log = logging.getLogger("packline.deploy.plant")
@@ -56,34 +57,44 @@ class MachineOptions:
     Attributes:
         dt: simulation tick, s.
         warmup_s: steady warm-up before t = 0, s.
-        history: observation frames.
-        gamma_s, delta_s: control and planned delay, s.
+        history: observation frames; None: the machine file's (30 on the shipped ones).
+        gamma_s, delta_s: control and planned delay, s; None: the machine file's (1 and
+            8 on the reference).
         obs_matching: observe the line as predicted for k + gamma + delta.
         inflow_source: ``counter`` or ``vision``.
         seed: PRNG seed of the reset (as ``eval.run --seed``).
         fallback: the machine's own controller, ``counterff`` or ``baseline``.
+        machine: the machine file (a shipped name or a path) the line is built from.
     """
 
     dt: float = 0.05
     warmup_s: float = EnvConfig.warmup_s
-    history: int = EnvConfig.history
-    gamma_s: float = 1.0
-    delta_s: float = 8.0
+    history: int | None = None
+    gamma_s: float | None = None
+    delta_s: float | None = None
     obs_matching: bool = True
     inflow_source: str = "counter"
     seed: int = 0
     fallback: str = "counterff"
+    machine: str = DEFAULT_MACHINE
 
     def config(self) -> EnvConfig:
-        return EnvConfig(
+        """The machine's static configuration with these options' tick, history, warm-up."""
+        m = load_machine(self.machine)
+        cfg = EnvConfig(
             dt=self.dt,
-            history=self.history,
+            history=m.history if self.history is None else self.history,
             warmup_s=self.warmup_s,
             inflow_source=self.inflow_source,
         )
+        return machine_config(m, cfg)
 
     def overrides(self) -> dict:
-        return dict(gamma_s=self.gamma_s, delta_s=self.delta_s, obs_matching=self.obs_matching)
+        """``env.make_params``'s machine and overrides: the delays, the matching."""
+        m = load_machine(self.machine)
+        gamma = m.gamma_s if self.gamma_s is None else self.gamma_s
+        delta = m.delta_s if self.delta_s is None else self.delta_s
+        return dict(machine=m, gamma_s=gamma, delta_s=delta, obs_matching=self.obs_matching)
 
 
 def _fallback(name: str):
@@ -162,6 +173,10 @@ class Line:
 
     def spec(self) -> dict:
         return dspec.observation_spec(self.params)
+
+    def record(self) -> dict:
+        """The machine's record the plant publishes (name, layout, sha256)."""
+        return load_machine(self.options.machine).record()
 
     def limits(self) -> SpeedLimits:
         p = self.params
@@ -279,7 +294,7 @@ class Plant:
         self.server = PlantServer(self.endpoint, self.line.spec(), self.line.limits(),
                                   self.security, on_reject=self._rejected,
                                   lease_steps=self.clock.lease_steps,
-                                  on_beat=self._beat)  # fmt: skip
+                                  on_beat=self._beat, machine=self.line.record())  # fmt: skip
         await self.server.start()
         view = None
         try:
@@ -465,6 +480,9 @@ class Plant:
             deadline_s=self.clock.deadline_s, limit_accel=self.clock.limit_accel,
             a_max=float(p.a_max),
         )  # fmt: skip
+        machine = load_machine(o.machine).name
+        if machine != DEFAULT_MACHINE:  # the reference's rows stay as they were
+            row["machine"] = machine
         row.update({k: _python(x) for k, x in v["summary"].items()})
         row.update(
             ms_per_sim_s=1000.0 * wall_s / max(n * p.cfg.control_s, 1e-9),

@@ -9,10 +9,18 @@ from a raw observation in float32:
    ``clip((obs - mean) / sqrt(m2 / count + 1e-8), -obs_clip, obs_clip)``;
 2. the actor MLP (``Dense_i``: ``tanh(x @ kernel + bias)``, the last one linear);
 3. with ``ff_prior``, plus the feed-forward action of the raw observation (the
-   matched speed of the newest frame's two inflow features, held to [v_min, v_max]);
+   matched speed of the newest frame's inflow features, one a lane, held to
+   [v_min, v_max]);
 4. clipped to [-1, 1].
 
-Importing this module loads neither jax, flax, ``train`` nor ``eval``. A policy
+A frame has 8 features and one inflow feature per lane (:func:`feature_names`): 10 on
+the reference line's two lanes, 9 on a one-lane tray packer. A policy acts on the
+layout it was trained on (its file's machine record; a file without one is the
+reference's): :meth:`PolicyRuntime.check_layout` refuses a plant of another layout with
+the difference, and the prior refuses constants of another lane or layer count.
+
+Importing this module loads neither jax, flax, ``train`` nor ``eval`` (the machine
+files are read with :mod:`packline.machine`, standard library only). A policy
 whose actor reads the simulator's hidden state (``actor_state``) is refused: no
 machine publishes it. The machine's constants the prior needs come in a
 :class:`PriorConstants` (``packline.deploy.spec.prior_constants`` builds them from
@@ -31,20 +39,23 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from packline.machine import layout_difference
+from packline.machine import DEFAULT_MACHINE, MachineError, compare_layouts, load_machine
 
 FORMAT = "packline.policy"  # train.policy.FORMAT
 FORMAT_VERSION = 1  # train.policy.FORMAT_VERSION
-N_FEATURES = 10  # packline.config.N_FEATURES: one observation frame
+N_FEATURES = 10  # packline.config.N_FEATURES: the reference line's frame (two lanes)
+FRAME_FIXED = 8  # packline.config.FRAME_FIXED: features of a frame besides the lanes'
+REFERENCE_LANES, REFERENCE_LAYERS = 2, 2  # the reference line's (a spec before machines)
 # The frame of packline.observation.frame, in order; each mapped to [-1, 1] by
 # 2 (x - lo) / (hi - lo) - 1 (the flags as they are, 0 or 1). Matched observation: the
 # speeds are the commands executing at k + gamma + delta and one step before, and the
-# distances are predicted for then; plain: the line at k.
-FEATURE_NAMES = (
+# distances are predicted for then; plain: the line at k. Between the speeds and the
+# distances, one inflow feature per lane (feature_names).
+_HEAD = (
     "box_belt_speed",  # m/s
     "box_belt_speed_prev",  # m/s, one control step earlier
-    "inflow_lane0",  # products/min over the inflow window (at the counter or the vision)
-    "inflow_lane1",  # products/min
+)
+_TAIL = (
     "empty_box_to_checkout",  # m, the closest empty box (+1 when there is none)
     "product1_to_checkout",  # m, the most downstream unassigned product (+1: none)
     "product2_to_checkout",  # m, the second one (+1: none)
@@ -52,6 +63,20 @@ FEATURE_NAMES = (
     "product1_present",  # 0 or 1
     "product2_present",  # 0 or 1
 )
+
+
+def feature_names(n_lanes: int) -> tuple[str, ...]:
+    """The names of one frame's features on a line of ``n_lanes`` lanes, in order.
+
+    ``inflow_laneL`` is lane L's products/min over the inflow window (at the counter
+    or the vision), lane 0 first.
+    """
+    if isinstance(n_lanes, bool) or not isinstance(n_lanes, int) or n_lanes < 1:
+        raise ValueError(f"n_lanes must be a whole number >= 1, got {n_lanes!r}")
+    return (*_HEAD, *(f"inflow_lane{lane}" for lane in range(n_lanes)), *_TAIL)
+
+
+FEATURE_NAMES = feature_names(REFERENCE_LANES)  # the reference line's frame
 # The trainer never sets EnvConfig.control_s: every policy acts once per 1.0 s.
 TRAINED_CONTROL_S = 1.0
 # PPOConfig's fields (train/config.py) and, for those read here, what a file without the
@@ -67,9 +92,9 @@ _CONFIG_FIELDS = frozenset(
     "checkpoint_every keep_checkpoints stop_max_s both_stop_prob surge_lo surge_hi "
     "startup_prob train_traces trace_fraction mu_accel prior_frames".split()
 )
+# The delays of a config without them are its machine file's (PPOConfig.MACHINE_DELAY).
 _CONFIG_DEFAULTS = {
-    "gamma_s": 1.0,
-    "delta_s": 8.0,
+    "machine": DEFAULT_MACHINE,
     "obs_matching": True,
     "history": 30,
     "inflow_window_s": 10.0,
@@ -96,9 +121,12 @@ class PriorConstants:
         v_max: highest box belt speed, m/s (action +1).
         inflow_hi: products/min that the inflow features map to +1 (0 maps to -1).
         box_pitch: m of box belt travel between boxes.
-        slots_per_layer: product slots in one layer of a box (two layers a box).
+        slots_per_layer: product slots in one layer of a box.
         history: frames in the observation (the newest is the last).
-        n_features: features per frame (10).
+        n_features: features per frame: 8 and one per lane (10 on the reference); None:
+            derived from ``n_lanes``.
+        n_lanes: product lanes (one inflow feature each, summed by the prior).
+        n_layers: layers of a box (a box holds ``n_layers * slots_per_layer``).
     """
 
     v_min: float
@@ -107,7 +135,9 @@ class PriorConstants:
     box_pitch: float
     slots_per_layer: int
     history: int
-    n_features: int = N_FEATURES
+    n_features: int | None = None
+    n_lanes: int = REFERENCE_LANES
+    n_layers: int = REFERENCE_LAYERS
 
     def __post_init__(self):
         for name in ("v_min", "v_max", "inflow_hi", "box_pitch"):
@@ -117,7 +147,9 @@ class PriorConstants:
             if not math.isfinite(float(value)):
                 raise ValueError(f"PriorConstants.{name} must be finite, got {value!r}")
             object.__setattr__(self, name, float(value))
-        for name in ("slots_per_layer", "history", "n_features"):
+        if self.n_features is None:
+            object.__setattr__(self, "n_features", FRAME_FIXED + self.n_lanes)
+        for name in ("slots_per_layer", "history", "n_features", "n_lanes", "n_layers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"PriorConstants.{name} must be a positive integer, got {value!r}")
@@ -126,8 +158,11 @@ class PriorConstants:
             raise ValueError(f"PriorConstants: v_min {self.v_min} exceeds v_max {self.v_max}")
         if self.inflow_hi <= 0 or self.box_pitch <= 0:
             raise ValueError("PriorConstants: inflow_hi and box_pitch must be positive")
-        if self.n_features != N_FEATURES:
-            raise ValueError(f"PriorConstants: n_features {self.n_features}, not {N_FEATURES}")
+        if self.n_features != FRAME_FIXED + self.n_lanes:
+            raise ValueError(
+                f"PriorConstants: n_features {self.n_features}, not "
+                f"{FRAME_FIXED + self.n_lanes} ({FRAME_FIXED} and one per lane of {self.n_lanes})"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of every field."""
@@ -135,7 +170,8 @@ class PriorConstants:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PriorConstants:
-        """Inverse of :meth:`to_dict`.
+        """Inverse of :meth:`to_dict`. ``n_lanes`` and ``n_layers`` may be absent (a
+        spec published before machines: the reference line's two and two).
 
         Raises:
             ValueError: a key missing or unknown, or a value out of range.
@@ -143,7 +179,8 @@ class PriorConstants:
         if not isinstance(d, dict):
             raise ValueError(f"prior constants must be a dict, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        missing, extra = sorted(names - set(d)), sorted(set(d) - names)
+        required = names - {"n_lanes", "n_layers"}
+        missing, extra = sorted(required - set(d)), sorted(set(d) - names)
         if missing or extra:
             raise ValueError(f"prior constants: missing keys {missing}, unknown keys {extra}")
         return cls(**d)
@@ -159,18 +196,21 @@ class PriorF32:
     v_max: np.float32
     span: np.float32  # max(v_max - v_min, 1e-9)
     inflow_hi: np.float32
-    slots2: np.float32  # 2 * slots_per_layer
+    slots_per_box: np.float32  # n_layers * slots_per_layer
     box_pitch: np.float32
+    n_features: int = N_FEATURES  # features per frame
+    n_lanes: int = REFERENCE_LANES  # inflow features, from index 2 of a frame
 
     @classmethod
     def of(cls, c: PriorConstants) -> PriorF32:
         f = np.float32
         span = np.maximum(f(c.v_max) - f(c.v_min), f(1e-9))
-        slots2 = f(2.0) * f(c.slots_per_layer)
+        slots_per_box = f(float(c.n_layers)) * f(c.slots_per_layer)  # as config.matched_speed
         newest = (c.history - 1) * c.n_features
         return cls(
-            newest, c.history, f(c.v_min), f(c.v_max), span, f(c.inflow_hi), slots2, f(c.box_pitch)
-        )
+            newest, c.history, f(c.v_min), f(c.v_max), span, f(c.inflow_hi), slots_per_box,
+            f(c.box_pitch), c.n_features, c.n_lanes,
+        )  # fmt: skip
 
 
 _ONE, _HALF, _TWO, _SIXTY = (np.float32(v) for v in (1.0, 0.5, 2.0, 60.0))
@@ -197,11 +237,12 @@ def prior_action(obs: np.ndarray, c: PriorF32, frames: int = 1) -> np.ndarray:
     """
     if not 1 <= frames <= c.history:
         raise ValueError(f"prior frames must be in [1, history={c.history}], got {frames}")
-    framed = obs[..., : c.history * N_FEATURES].reshape(obs.shape[:-1] + (c.history, -1))
-    mean = framed[..., c.history - frames :, 2:4].mean(axis=-2, dtype=np.float32)
-    lane0 = (mean[..., 0] + _ONE) * _HALF * c.inflow_hi  # products/min
-    lane1 = (mean[..., 1] + _ONE) * _HALF * c.inflow_hi
-    speed = _clip((lane0 + lane1) / _SIXTY / c.slots2 * c.box_pitch, c.v_min, c.v_max)
+    framed = obs[..., : c.history * c.n_features].reshape(obs.shape[:-1] + (c.history, -1))
+    mean = framed[..., c.history - frames :, 2 : 2 + c.n_lanes].mean(axis=-2, dtype=np.float32)
+    total = (mean[..., 0] + _ONE) * _HALF * c.inflow_hi  # products/min, lane 0
+    for lane in range(1, c.n_lanes):  # lane by lane, in jnp.sum's order
+        total = total + (mean[..., lane] + _ONE) * _HALF * c.inflow_hi
+    speed = _clip(total / _SIXTY / c.slots_per_box * c.box_pitch, c.v_min, c.v_max)
     return _TWO * (speed - c.v_min) / c.span - _ONE
 
 
@@ -256,20 +297,43 @@ def read_payload(path: str) -> dict[str, Any]:
     return payload
 
 
-def _check_reference_layout(meta: dict[str, Any], path: str) -> None:
-    """Refuses a policy trained on a machine of another layout, naming the differences
-    (a file without a machine record is the reference's)."""
+def _machine_record(meta: dict[str, Any], path: str) -> dict[str, Any]:
+    """The machine a policy was trained on: its file's record (name, layout, sha256), or
+    the reference line's for a file without one (every file before machines).
+
+    Raises:
+        ValueError: a record without a name or a layout of the known keys.
+    """
     record = meta.get("machine")
     if record is None:
-        return
-    layout = record.get("layout", {}) if isinstance(record, dict) else {}
-    diff = layout_difference(layout, "reference")  # the layout this runtime deploys
-    if diff:
-        name = record.get("name") if isinstance(record, dict) else record
+        return load_machine(DEFAULT_MACHINE).record()
+    layout = record.get("layout") if isinstance(record, dict) else None
+    keys = set(load_machine(DEFAULT_MACHINE).layout())
+    if not isinstance(layout, dict) or set(layout) != keys or not record.get("name"):
         raise ValueError(
-            f"policy file {path!r} was trained on machine {name!r}, whose layout differs from "
-            f"the reference line's this runtime deploys: {diff}"
+            f"policy file {path!r} is damaged (its machine record {record!r} has no name or "
+            f"no layout of {sorted(keys)})"
         )
+    return record
+
+
+def _machine_delays(config: dict[str, Any], path: str) -> dict[str, float]:
+    """The delays a config without them trained with: its machine file's.
+
+    Raises:
+        ValueError: the config names a machine file this host cannot read.
+    """
+    missing = [k for k in ("gamma_s", "delta_s") if k not in config]
+    if not missing:
+        return {}
+    try:
+        m = load_machine(config["machine"])
+    except MachineError as e:
+        raise ValueError(
+            f"policy file {path!r} has no {' or '.join(missing)}: they are its machine "
+            f"{config['machine']!r}'s, which cannot be read here ({e})"
+        ) from None
+    return {k: getattr(m, k) for k in missing}
 
 
 def _read_config(config: dict[str, Any], path: str) -> dict[str, Any]:
@@ -288,6 +352,7 @@ def _read_config(config: dict[str, Any], path: str) -> dict[str, Any]:
             f"{unknown} (a newer trainer); load it with train.policy.load_policy"
         )
     config = {**_CONFIG_DEFAULTS, **_LEGACY_VALUES, **config}
+    config.update(_machine_delays(config, path))
     frames, history = config["prior_frames"], config["history"]
     if isinstance(frames, bool) or not isinstance(frames, int) or not 1 <= frames <= history:
         raise ValueError(
@@ -349,7 +414,11 @@ class PolicyRuntime:
 
     Attributes:
         path: the file it was read from.
-        obs_dim: observation length D the actor reads (``history * 10``).
+        machine: the machine it was trained on: ``{"name", "layout", "sha256"}`` (the
+            file's record; the reference line's for a file without one).
+        layout: ``machine["layout"]``: lanes, robots, layers, patterns, slots, each
+            robot's layer and pattern.
+        obs_dim: observation length D the actor reads (``history * (8 + n_lanes)``).
         training: env options the policy was trained with (gamma_s, delta_s,
             obs_matching, history, inflow_window_s, inflow_source, control_s).
         ff_prior: the action is the feed-forward action plus the actor's mean; ``act``
@@ -365,8 +434,17 @@ class PolicyRuntime:
             tanh after all but the last.
     """
 
-    def __init__(self, path: str, config: dict[str, Any], layers, norm: dict[str, np.ndarray]):
+    def __init__(
+        self,
+        path: str,
+        config: dict[str, Any],
+        layers,
+        norm: dict[str, np.ndarray],
+        machine: dict[str, Any] | None = None,
+    ):
         self.path = path
+        self.machine = machine or load_machine(DEFAULT_MACHINE).record()
+        self.layout = dict(self.machine["layout"])
         self.obs_dim = int(layers[0][0].shape[0])
         self.training = {k: config[k] for k in _ENV_KEYS}
         self.training["control_s"] = TRAINED_CONTROL_S
@@ -403,7 +481,7 @@ class PolicyRuntime:
             norm = {k: raw_norm[k] for k in ("count", "mean", "m2")}
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"policy file {path!r} is damaged ({e!r})") from e
-        _check_reference_layout(meta, path)
+        record = _machine_record(meta, path)
         config = _read_config(raw_config, path)
         if not 0 < actor_dim <= obs_dim:
             raise ValueError(f"policy file {path!r}: actor_dim {actor_dim} for obs_dim {obs_dim}")
@@ -424,7 +502,7 @@ class PolicyRuntime:
         norm_shapes = {"count": (), "mean": (obs_dim,), "m2": (obs_dim,)}
         norm = {k: _check_array(norm[k], s, f"{what} norm/{k}") for k, s in norm_shapes.items()}
         _check_finite(path, {**arrays, **{f"norm/{k}": v for k, v in norm.items()}})
-        runtime = cls(path, config, layers, norm)
+        runtime = cls(path, config, layers, norm, record)
         runtime._check_bounded()
         return runtime
 
@@ -478,6 +556,13 @@ class PolicyRuntime:
             raise ValueError(
                 f"prior constants are for {prior.history} frames of {prior.n_features}; "
                 f"policy {self.path!r} reads {self.obs_dim} inputs"
+            )
+        mine = (self.layout["n_lanes"], self.layout["n_layers"])
+        if (prior.n_lanes, prior.n_layers) != mine:
+            raise ValueError(
+                f"prior constants are of a line of {prior.n_lanes} lane(s) and "
+                f"{prior.n_layers} layer(s); policy {self.path!r} was trained on machine "
+                f"{self.machine['name']!r}: {mine[0]} lane(s), {mine[1]} layer(s)"
             )
         self._prior = (prior, PriorF32.of(prior))
         return self._prior[1]
@@ -569,7 +654,8 @@ class PolicyRuntime:
         """
         if not isinstance(spec, dict):
             raise ValueError(f"observation spec must be a dict, got {type(spec).__name__}")
-        want = {**self.training, "obs_dim": self.obs_dim, "feature_names": list(FEATURE_NAMES)}
+        names = list(feature_names(self.layout["n_lanes"]))
+        want = {**self.training, "obs_dim": self.obs_dim, "feature_names": names}
         problems = []
         for key, expected in want.items():
             if key not in spec:
@@ -583,12 +669,38 @@ class PolicyRuntime:
                     problems.append(
                         f"prior.history: plant {prior.history}, policy {self.training['history']}"
                     )
+                for key in ("n_lanes", "n_layers"):
+                    if getattr(prior, key) != self.layout[key]:
+                        problems.append(
+                            f"prior.{key}: plant {getattr(prior, key)}, policy {self.layout[key]}"
+                        )
             except ValueError as e:
                 problems.append(f"prior: {e}")
         if problems:
             raise ValueError(
                 f"the plant's observation does not match policy {self.path!r}: "
                 + "; ".join(problems)
+            )
+
+    def check_layout(self, machine: dict[str, Any]) -> None:
+        """Refuses a plant of another layout than the one the policy was trained on.
+
+        Args:
+            machine: the plant's machine record as it publishes it (``Layout/Json``:
+                ``{"name", "layout", "sha256"}``, ``packline.machine.Machine.record``).
+
+        Raises:
+            ValueError: naming both machines and every difference (policy's vs plant's).
+        """
+        layout = machine.get("layout") if isinstance(machine, dict) else None
+        if not isinstance(layout, dict):
+            raise ValueError(f"the plant's machine record {machine!r} has no layout")
+        diff = compare_layouts(self.layout, layout)
+        if diff:
+            mine, theirs = self.machine["name"], machine.get("name")
+            raise ValueError(
+                f"policy {self.path!r} was trained on machine {mine!r}, whose layout differs "
+                f"from the plant's machine {theirs!r} ({mine} vs {theirs}): {diff}"
             )
 
 

@@ -73,6 +73,8 @@ class PlantServer:
         lease_steps: missed steps in a row after which the holder loses control.
         on_beat: called every heartbeat; the variables it returns are published
             (those changed since the last beat), so counters move while Idle too.
+        machine: the machine's record (``packline.machine.Machine.record``: name,
+            layout, sha256), published under ``Layout``; None: the reference line's.
     """
 
     def __init__(
@@ -84,9 +86,11 @@ class PlantServer:
         on_reject: Callable[[int], None] | None = None,
         lease_steps: int = 3,
         on_beat: Callable[[], dict] | None = None,
+        machine: dict | None = None,
     ):
         self.endpoint = endpoint
         self.spec = spec
+        self.machine = machine
         self.security = security
         self.refusals = sec.Refusals()
         self.gate = CommandGate(limits, _log.info)
@@ -125,7 +129,7 @@ class PlantServer:
             "RequestControl": self._request_control, "ReleaseControl": self._release_control,
         }  # fmt: skip
         obs_dim = int(self.spec["obs_dim"])
-        self.nodes = await asp.build(server, obs_dim, self.spec, methods)
+        self.nodes = await asp.build(server, obs_dim, self.spec, methods, self.machine)
         await self.write({"Status/StateCurrent": PACKML_IDLE, "Status/UnitModeCurrent": 1})
         await server.start()
         self._server = server

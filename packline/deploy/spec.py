@@ -12,11 +12,16 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from packline.config import N_FEATURES, EnvParams
-from packline.deploy.runtime import FEATURE_NAMES, PriorConstants
+from packline.config import EnvParams
+from packline.deploy.runtime import PriorConstants, feature_names
 
-# Units of FEATURE_NAMES (before the [-1, 1] mapping).
-FEATURE_UNITS = ("m/s", "m/s", "products/min", "products/min", "m", "m", "m", "1", "1", "1")
+
+def feature_units(n_lanes: int) -> tuple[str, ...]:
+    """Units of ``feature_names(n_lanes)`` (before the [-1, 1] mapping)."""
+    return ("m/s", "m/s", *("products/min",) * n_lanes, "m", "m", "m", "1", "1", "1")
+
+
+FEATURE_UNITS = feature_units(2)  # the reference line's frame
 
 
 def prior_constants(params: EnvParams) -> PriorConstants:
@@ -26,17 +31,20 @@ def prior_constants(params: EnvParams) -> PriorConstants:
         params: concrete (not traced) machine parameters.
 
     Returns:
-        v_min, v_max, inflow_hi, box_pitch, slots_per_layer, history and n_features,
-        the float fields exactly the float32 values of ``params``.
+        v_min, v_max, inflow_hi, box_pitch, slots_per_layer, history, n_features,
+        n_lanes and n_layers, the float fields exactly the float32 values of ``params``.
     """
+    cfg = params.cfg
     return PriorConstants(
         v_min=float(params.v_min),
         v_max=float(params.v_max),
         inflow_hi=float(params.inflow_hi),
         box_pitch=float(params.box_pitch),
         slots_per_layer=int(params.slots_per_layer),
-        history=int(params.cfg.history),
-        n_features=N_FEATURES,
+        history=int(cfg.history),
+        n_features=int(cfg.n_features),
+        n_lanes=int(cfg.n_lanes),
+        n_layers=int(cfg.n_layers),
     )
 
 
@@ -46,15 +54,15 @@ def feature_bounds(params: EnvParams) -> tuple[list[float], list[float]]:
     The presence flags are not mapped: their (lo, hi) is (-1, 1), the identity.
 
     Returns:
-        (lo, hi), each 10 floats in the order of ``FEATURE_NAMES``.
+        (lo, hi), each ``cfg.n_features`` floats (10 on the reference) in the order of
+        ``feature_names(cfg.n_lanes)``.
     """
     v_hi = jnp.maximum(params.v_max, params.v_min + 1e-6)  # as observation.frame
     box_span = params.box_checkout_x - params.box_infeed_x
     pairs = [
         (params.v_min, v_hi),
         (params.v_min, v_hi),
-        (0.0, params.inflow_hi),
-        (0.0, params.inflow_hi),
+        *[(0.0, params.inflow_hi)] * params.cfg.n_lanes,
         (0.0, box_span),
         (0.0, params.product_checkout_x),
         (0.0, params.product_checkout_x),
@@ -72,19 +80,21 @@ def observation_spec(params: EnvParams) -> dict[str, Any]:
         params: concrete machine parameters.
 
     Returns:
-        feature_names (10 per frame), feature_units, history (frames, oldest first),
-        obs_dim (history * 10), gamma_s, delta_s, control_s, inflow_window_s,
-        inflow_source ("counter" or "vision"), obs_matching, counter_lead_s, lo and
-        hi (10 floats each: the mapping bounds), missing_value (a missing item's
-        distance feature, with its flag 0) and prior (``PriorConstants.to_dict()``).
+        feature_names (8 + one per lane a frame: 10 on the reference), feature_units,
+        history (frames, oldest first), obs_dim (history * features), gamma_s, delta_s,
+        control_s, inflow_window_s, inflow_source ("counter" or "vision"),
+        obs_matching, counter_lead_s, lo and hi (a float per feature: the mapping
+        bounds), missing_value (a missing item's distance feature, with its flag 0) and
+        prior (``PriorConstants.to_dict()``). The layout is published beside it
+        (``packline.machine.Machine.record``, the address space's ``Layout`` nodes).
     """
     cfg = params.cfg
     lo, hi = feature_bounds(params)
     return {
-        "feature_names": list(FEATURE_NAMES),
-        "feature_units": list(FEATURE_UNITS),
+        "feature_names": list(feature_names(cfg.n_lanes)),
+        "feature_units": list(feature_units(cfg.n_lanes)),
         "history": int(cfg.history),
-        "obs_dim": int(cfg.history) * N_FEATURES,
+        "obs_dim": int(cfg.history) * int(cfg.n_features),
         "gamma_s": float(params.gamma_s),
         "delta_s": float(params.delta_s),
         "control_s": float(cfg.control_s),

@@ -1,8 +1,10 @@
 """The packaging line as a ``brax.envs.Env``, and its training wrapper with fresh resets.
 
 :class:`PacklineEnv` wraps the pure functions of :mod:`packline.env` for one line:
-the same observation, reward and episode length (``params.episode_s``), by default
-with the params ``train.ppo`` trains on (``PPOConfig().env_kwargs``). brax's
+the same observation, reward and episode length (``params.episode_s``), with the
+params given (``train.ppo``'s line is ``env.make_params(**PPOConfig().env_kwargs)``) or
+made from ``env.make_params`` keywords, as the Gymnasium wrapper takes them:
+``PacklineEnv(machine="tray")`` is the tray packer of ``packline/machines/tray.toml``. brax's
 ``State`` carries the line in ``pipeline_state`` (a :class:`packline.env.EnvState`)
 and, in ``info``, what brax's ``EpisodeWrapper`` would put there: ``truncation`` (1
 where the episode ended on its time limit and not by termination; the line never
@@ -44,16 +46,29 @@ class PacklineEnv(brax_base.Env):
 
     Args:
         params: machine and scenario parameters (``train.ppo``'s line is
-            ``env.make_params(**PPOConfig().env_kwargs)``).
+            ``env.make_params(**PPOConfig().env_kwargs)``); default
+            ``env.make_params(**overrides)``.
         privileged: the observation is a dict, ``{"state": obs [D], "privileged_state":
             obs followed by packline.env.critic_extra [D + E]}``, so brax's value
             network can read the privileged critic features (``value_obs_key``) and
             its policy the spec's observation alone (``policy_obs_key``); else the
             flat observation float32 [D].
+        **overrides: keywords of ``env.make_params`` (not with ``params``): ``machine``
+            (a shipped machine's name or a machine file: ``machine="tray"``), the
+            delays, any parameter.
+
+    Raises:
+        ValueError: overrides together with ``params``, params that are not
+            EnvParams, or parameters the machine cannot run with.
+        packline.machine.MachineError: a bad machine file (file, key and reason).
     """
 
-    def __init__(self, params: EnvParams, privileged: bool = False):
-        self._params = params
+    def __init__(self, params: EnvParams | None = None, privileged: bool = False, **overrides):
+        if params is not None and overrides:
+            raise ValueError(f"give params or make_params overrides, not both: {sorted(overrides)}")
+        if params is not None and not isinstance(params, EnvParams):
+            raise ValueError(f"params must be an EnvParams, got {type(params).__name__}")
+        self._params = env.make_params(**overrides) if params is None else params
         self._privileged = bool(privileged)
 
     @property

@@ -7,6 +7,7 @@ import sys
 from eval import commission as ec
 from packline import traces as tr
 from packline.deploy import local
+from packline.machine import MACHINES_DIR
 
 
 def _row(name, boxes=30, empty=0, partial=0, lost=1):
@@ -47,3 +48,25 @@ def test_commission_runs_plant_and_controller_as_processes(tmp_path):
     assert len(checks) == 8 and all(ln.rstrip().endswith("yes") for ln in checks), checks
     assert row["refused_by_reason"] == {"anonymous": 1, "observer": 1, "control": 2}
     assert list(row["commanded_by"]) and row["lease_lapses"] == 0
+
+
+def test_machine_picks_its_policy_traces_and_plant_and_refuses_another_layout(tmp_path, capsys):
+    """--machine tray: ppo_tray.msgpack, tray's validation-kind set, the plant told; a
+    policy of another layout, a bad machine or one without a shipped policy end with
+    their message (exit 2) before any process starts."""
+    args = ec.parser().parse_args(["--machine", "tray"])
+    ec.resolve(args)
+    assert args.policy.endswith("ppo_tray.msgpack") and args.machine_name == "tray"
+    argv = ec.plant_argv(args, "opc.tcp://127.0.0.1:9", local.make_credentials(tmp_path), tmp_path)
+    assert argv[argv.index("--machine") + 1] == "tray" and argv[-2:] == ["--suite", "validation"]
+    assert ec._trace_names(args) == [f"scenario_{i}" for i in range(1, 8)]
+    assert ec.main(["--machine", "tray", "--policy", str(local.shipped_policy())]) == 2
+    err = capsys.readouterr().err
+    assert "plant's machine 'tray' (reference vs tray): n_lanes 2 vs 1" in err
+    assert ec.main(["--machine", "nowhere"]) == 2
+    assert "nowhere: file: no such machine file" in capsys.readouterr().err
+    mine = tmp_path / "mine.toml"
+    text = (MACHINES_DIR / "tray.toml").read_text()
+    mine.write_text(text.replace('name = "tray"', 'name = "mine"'))
+    assert ec.main(["--machine", str(mine)]) == 2
+    assert "no policy is shipped for machine 'mine': give --policy" in capsys.readouterr().err

@@ -14,7 +14,12 @@ from onnx import numpy_helper
 
 from eval.deploy_bench import action_times_us
 from packline.deploy.runtime import PolicyRuntime
-from tests.packline.deploy.test_runtime import POLICIES, prior_frames_file, validation_rollout
+from tests.packline.deploy.test_runtime import (
+    DATA,
+    POLICIES,
+    prior_frames_file,
+    validation_rollout,
+)
 from train.export import default_prior, export_onnx, main
 
 
@@ -99,3 +104,34 @@ def test_deploy_bench_returns_finite_positive_times():
             assert math.isfinite(result[backend][key]) and result[backend][key] > 0
     assert all(d <= 1e-5 for d in result["max_abs_diff"].values()), result["max_abs_diff"]
     assert result["targets"] == {"numpy": 50.0} and isinstance(result["met"]["numpy"], bool)
+
+
+def test_a_machines_policy_exports_at_its_width_and_records_its_machine(tmp_path):
+    """ppo_tray (one lane): the input is 30 frames of 9 features, the prior reads the one
+    lane, the model records tray, and onnxruntime gives the runtime's actions (within
+    1e-5; the runtime equals Policy.act on tray, test_runtime) on observations whose
+    inflow moves the prior across the belt's range."""
+    from packline.machine import load_machine
+
+    path = DATA / "policies" / "ppo_tray.msgpack"
+    runtime = PolicyRuntime.load(path)
+    prior = default_prior(runtime)
+    assert (prior.n_lanes, prior.n_layers, prior.n_features) == (1, 1, 9)
+    model = onnx.load(export_onnx(path, tmp_path / "tray.onnx"))
+    props = {p.key: p.value for p in model.metadata_props}
+    assert json.loads(props["machine"]) == load_machine("tray").record()
+    assert json.loads(props["prior"]) == prior.to_dict()
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    assert inits["prior_lane0_index"].tolist() == [29 * 9 + 2 - 9 * i for i in (4, 3, 2, 1, 0)]
+    assert "prior_lane1_index" not in inits
+    session = _session(tmp_path / "tray.onnx")
+    (inp,) = session.get_inputs()
+    assert inp.shape[1] == 270 == runtime.obs_dim
+    obs = np.random.default_rng(0).uniform(-1, 1, (64, 270)).astype(np.float32)
+    obs[:, 2::9] = np.linspace(-0.6, 0.8, 64, dtype=np.float32)[:, None]  # 60 to 180 per min
+    want = runtime.act_batch(obs, prior)
+    assert np.ptp(want) > 0.3
+    assert np.max(np.abs(session.run(None, {"obs": obs})[0] - want)) <= 1e-5
+    reference = default_prior(PolicyRuntime.load(POLICIES["default"]))
+    with pytest.raises(ValueError, match="prior constants are for 30 frames of 10"):
+        export_onnx(path, tmp_path / "x.onnx", reference)

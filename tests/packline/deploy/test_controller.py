@@ -88,3 +88,60 @@ def test_a_missing_policy_file_ends_the_controller_with_a_message(tmp_path):
     out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.startswith("error: policy file") and "No such file" in out.stderr
+
+
+def test_a_plant_publishes_its_layout_and_refuses_a_policy_of_another(tmp_path):
+    """A tray plant's OPC UA face (no simulator): its Layout nodes are tray's; the
+    reference's policy is refused by the controller process (exit 3) with the
+    difference; tray's own policy passes the layout and the spec (in process)."""
+    from asyncua import Client
+
+    from packline import env
+    from packline.deploy import address_space as asp
+    from packline.deploy import spec as dspec
+    from packline.deploy.runtime import PolicyRuntime
+    from packline.deploy.safety import SpeedLimits
+    from packline.deploy.server import PlantServer, Security
+    from packline.machine import load_machine
+
+    tray = load_machine("tray")
+    tray_policy = local.shipped_policy().with_name("ppo_tray.msgpack")
+
+    async def scenario():
+        server = PlantServer(
+            f"opc.tcp://127.0.0.1:{local.free_port()}",
+            dspec.observation_spec(env.make_params(machine="tray")),
+            SpeedLimits(0.0, 0.3, 0.05, 1.0),
+            Security({}),
+            machine=tray.record(),
+        )
+        await server.start()
+        try:
+            async with Client(server.endpoint) as c:
+                ns = await c.get_namespace_index(asp.NAMESPACE)
+                read = lambda path: c.get_node(asp.node_id(ns, path)).read_value()  # noqa: E731
+                assert await read("Layout/MachineName") == "tray"
+                assert await read("Layout/MachineSha256") == tray.digest()
+                assert [await read(f"Layout/{k}") for k in ("Lanes", "Robots", "Layers")] == [
+                    1, 2, 1,
+                ]  # fmt: skip
+                assert await read("Layout/RobotPattern") == [0, 1]
+                assert await dc.plant_machine(c, ns) == tray.record()
+                names = await read("Control/ObservationSpec/FeatureNames")
+                assert len(names) == 9 and names[2] == "inflow_lane0"
+                ctl = dc.Controller(PolicyRuntime.load(tray_policy), dc.ControllerOptions("x"))
+                prior = await ctl._check_spec(c, ns)  # tray's policy: accepted
+                assert (prior.n_lanes, prior.n_layers, ctl.machine["name"]) == (1, 1, "tray")
+            argv = local.controller_argv(local.shipped_policy(), server.endpoint, None)
+            proc = await asyncio.create_subprocess_exec(
+                *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+            )
+            _, err = await asyncio.wait_for(proc.communicate(), 120)
+            return proc.returncode, err.decode()
+        finally:
+            await server.stop()
+
+    code, err = asyncio.run(scenario())
+    assert code == 3 and "Traceback" not in err, err
+    assert "refusing to control this plant" in err and "plant's machine 'tray'" in err
+    assert "(reference vs tray): n_lanes 2 vs 1; n_layers 2 vs 1; n_robots 4 vs 2" in err

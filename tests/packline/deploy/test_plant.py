@@ -1,5 +1,6 @@
 """The plant's address space and command line, without serving (no compilation)."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -90,3 +91,41 @@ def test_bad_command_lines_are_refused(argv):
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2
+
+
+def test_the_address_space_publishes_trays_layout_and_its_lanes_features():
+    """tray: one inflow feature a frame (9 bounds, 9 names), its prior of one lane and
+    one layer, and the Layout nodes of its record, each typed."""
+    from packline.machine import load_machine
+
+    tray = load_machine("tray")
+    spec = dspec.observation_spec(env.make_params(machine="tray"))
+    got = {d.path: (d.vtype, d.length, v) for d, v in asp.spec_variables(spec)}
+    base = "Control/ObservationSpec/"
+    assert got[base + "FeatureNames"][:2] == (VT.String, 9)
+    assert got[base + "FeatureNames"][2][1:4] == ["box_belt_speed_prev", "inflow_lane0",
+                                                  "empty_box_to_checkout"]  # fmt: skip
+    assert got[base + "Lo"][:2] == (VT.Double, 9) and got[base + "ObsDim"][2] == 270
+    assert got[base + "Prior/NLanes"][2] == 1 and got[base + "Prior/NLayers"][2] == 1
+    layout = {d.path: (d.vtype, d.length, v) for d, v in asp.layout_variables(tray.record())}
+    assert layout["Layout/MachineName"] == (VT.String, None, "tray")
+    assert layout["Layout/MachineSha256"][2] == tray.digest()
+    assert layout["Layout/Lanes"] == (VT.Int32, None, 1)
+    assert layout["Layout/Robots"][2] == 2 and layout["Layout/Layers"][2] == 1
+    assert layout["Layout/Patterns"][2] == 2 and layout["Layout/SlotsPerLayer"][2] == 6
+    assert layout["Layout/RobotLayer"] == (VT.Int32, 2, [0, 0])
+    assert layout["Layout/RobotPattern"] == (VT.Int32, 2, [0, 1])
+    assert json.loads(layout["Layout/Json"][2]) == tray.record()
+    for d, value in asp.layout_variables(tray.record()):
+        asp.TypedVariable(None, None, d).variant(value)  # each value is of its declared type
+    assert set(layout) == {path for path, *_ in asp.LAYOUT}
+
+
+def test_a_bad_machine_ends_the_plant_with_its_message(capsys, tmp_path):
+    assert cli.main(["plant", "--suite", "validation", "--machine", "nowhere"]) == 2
+    assert "nowhere: file: no such machine file" in capsys.readouterr().err
+    bad = tmp_path / "m.toml"
+    bad.write_text((Path(asp.__file__).parents[1] / "machines" / "tray.toml").read_text()
+                   .replace("pitch_m = 0.30", "pitch_mm = 300"))  # fmt: skip
+    assert cli.main(["plant", "--suite", "validation", "--machine", str(bad)]) == 2
+    assert "boxes.pitch_mm: wrong unit" in capsys.readouterr().err

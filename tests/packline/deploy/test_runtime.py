@@ -369,12 +369,80 @@ def test_refuses_non_finite_and_overflowing_parameters(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the shipped policies load without a warning
         for path in sorted((DATA / "policies").glob("*.msgpack")):
-            if path.stem in ("ppo_tray", "ppo_wide", "ppo_tall"):  # another machine's layout
-                assert "whose layout differs from the reference line's" in _refusal(path)
-            else:
-                PolicyRuntime.load(path)
+            PolicyRuntime.load(path)  # every machine's (each acts on its own layout)
 
 
 def test_a_missing_policy_file_is_refused_by_name(tmp_path):
     missing = tmp_path / "nowhere.msgpack"
     assert _refusal(missing) == f"policy file {str(missing)!r}: No such file or directory"
+
+
+MACHINE_POLICIES = {m: DATA / "policies" / f"ppo_{m}.msgpack" for m in ("tray", "tall")}
+
+
+@functools.cache
+def machine_rollout(name: str, steps: int = 40) -> Rollout:
+    """A shipped machine's policy in its own closed loop on its machine (cached): a
+    randomised line, 10 s of warm-up, ``steps`` control steps."""
+    from train.policy import load_policy
+
+    policy = load_policy(str(MACHINE_POLICIES[name]))
+    params = env.make_params(EnvConfig(warmup_s=10.0), machine=name, **policy.env_overrides)
+    obs, actions = _closed_loop(policy, params, jax.random.PRNGKey(3), steps)
+    return Rollout(np.asarray(obs), np.asarray(actions), params, prior_constants(params))
+
+
+@pytest.mark.parametrize("name", sorted(MACHINE_POLICIES))
+def test_a_machines_policy_acts_as_policy_act_on_its_machine(name):
+    """tray (one lane: 9 features a frame) and tall (three layers): the runtime's actions
+    are ``Policy.act``'s within 1e-6 on 40 s of its own closed loop; its plant's spec
+    and layout are accepted."""
+    from packline.machine import load_machine
+
+    roll = machine_rollout(name)
+    policy = PolicyRuntime.load(MACHINE_POLICIES[name])
+    cfg = roll.params.cfg
+    assert policy.machine["name"] == name and policy.layout == load_machine(name).layout()
+    assert policy.obs_dim == cfg.history * (8 + cfg.n_lanes) == roll.obs.shape[1]
+    assert (roll.prior.n_lanes, roll.prior.n_layers) == (cfg.n_lanes, cfg.n_layers)
+    assert np.ptp(roll.actions) > 0.01  # the policy moves: a real comparison
+    batch = policy.act_batch(roll.obs, roll.prior)
+    one = np.array([policy.act(o, roll.prior) for o in roll.obs[:10]], np.float32)
+    assert np.max(np.abs(batch - roll.actions)) <= 1e-6
+    assert np.max(np.abs(one - roll.actions[:10])) <= 1e-6
+    ours = rt.prior_action(roll.obs, rt.PriorF32.of(roll.prior), policy.prior_frames)
+    theirs = jax.jit(env.feed_forward_action, static_argnums=2)(
+        roll.obs, roll.params, policy.prior_frames
+    )
+    assert np.max(np.abs(ours - np.asarray(theirs))) <= 1e-6
+    policy.check_spec(json.loads(json.dumps(observation_spec(roll.params))))
+    policy.check_layout(load_machine(name).record())
+
+
+def test_a_policy_refuses_another_layouts_plant_prior_and_spec():
+    """The reference's policy on tray's and tall's plants, and tall's on the reference's:
+    each refusal names the difference (tall's frame has the reference's length)."""
+    from packline.machine import load_machine
+
+    ref = PolicyRuntime.load(POLICIES["default"])
+    tall = PolicyRuntime.load(MACHINE_POLICIES["tall"])
+    with pytest.raises(ValueError) as info:
+        ref.check_layout(load_machine("tray").record())
+    msg = str(info.value)
+    assert "trained on machine 'reference'" in msg and "plant's machine 'tray'" in msg
+    assert "n_lanes 2 vs 1" in msg and "n_layers 2 vs 1" in msg
+    with pytest.raises(ValueError, match=r"n_layers 3 vs 2; slots_per_layer 4 vs 6"):
+        tall.check_layout(load_machine("reference").record())
+    prior_tall = prior_constants(env.make_params(machine="tall"))
+    obs = np.zeros(300, np.float32)
+    with pytest.raises(ValueError, match=r"line of 2 lane\(s\) and 3 layer\(s\).*'reference'"):
+        ref.act(obs, prior_tall)  # the same length of observation, another box
+    with pytest.raises(ValueError, match="prior constants are for 30 frames of 9"):
+        ref.act(obs, prior_constants(env.make_params(machine="tray")))
+    with pytest.raises(ValueError) as info:
+        ref.check_spec(observation_spec(env.make_params(machine="tray")))
+    msg = str(info.value)
+    assert "obs_dim: plant 270, policy 300" in msg and "prior.n_lanes: plant 1, policy 2" in msg
+    assert "delta_s: plant 3.0, policy 8.0" in msg
+    assert "feature_names: plant ['box_belt_speed', 'box_belt_speed_prev', 'inflow_lane0', " in msg
+    assert rt.feature_names(3)[2:5] == ("inflow_lane0", "inflow_lane1", "inflow_lane2")

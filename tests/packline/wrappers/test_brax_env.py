@@ -120,3 +120,18 @@ def test_wrap_for_training_refuses_what_it_cannot_do(line):
     with pytest.raises(ValueError, match="action_repeat"):
         wrap_for_training(line, action_repeat=2)
     assert wrap_for_training(line, episode_length=line.episode_length).unwrapped is line
+
+
+def test_the_machine_comes_as_a_make_params_keyword_as_for_gymnasium():
+    """``PacklineEnv(machine="tray")``: the tray packer's line (one lane, 8 + 1 features a
+    frame); params and keywords together, or a bad machine, are refused (no compiling)."""
+    tray = PacklineEnv(machine="tray", privileged=True, delta_s=2.0)
+    cfg = tray.params.cfg
+    assert (cfg.n_lanes, cfg.n_robots, cfg.n_layers) == (1, 2, 1)
+    assert float(tray.params.delta_s) == 2.0 and tray.privileged
+    assert tray.observation_size["state"] == (cfg.history * 9,)
+    assert float(PacklineEnv(machine="tray").params.delta_s) == 3.0  # the file's delta
+    with pytest.raises(ValueError, match="not both"):
+        PacklineEnv(tray.params, machine="tray")
+    with pytest.raises(ValueError, match="no such machine file"):
+        PacklineEnv(machine="no_such_line")
