@@ -1,40 +1,50 @@
-"""A SimPy reference model of the reference machine, replaying a run log open-loop.
+"""A SimPy reference model of any machine file's line, replaying a run log open-loop.
 
 Written from ``shared/design/machine.md`` alone (layout, products, boxes, robots,
-the default scheduler, the box belt's drive ramp, checkouts, tags, metrics), not
-from the JAX simulator: the speed peer a user would write instead, and an
-independent cross-check of ``packline``. It replays what ``python -m eval.run
---log DIR`` wrote for a trace NAME: every detection (``NAME.detections.csv``, the
-warm-up's included) and the executed speed profile (``NAME.profile.csv``).
+the default scheduler, the box belt's drive ramp, checkouts, tags, metrics; "Other
+machines" for n lanes, any robots, L layers and P patterns), not from the JAX
+simulator: the speed peer a user would write instead, and an independent
+cross-check of ``packline``. Every number of the line comes from its machine file
+(:func:`packline.machine.load_machine`: a shipped name, a path or a ``Machine``),
+nothing is re-typed here. It replays what ``python -m eval.run [--machine M] --log
+DIR`` wrote for a trace NAME: every detection (``NAME.detections.csv``, the
+warm-up's included) and the executed speed profile (``NAME.profile.csv``); the
+``NAME.run.json`` beside them names the machine (none: the reference).
 
 The model is event-driven in continuous time: a process per product (planning at
 the planning point, a retry every tick while unassigned, loss at product
 checkout), one per robot cycle (pick, place, re-plan or rejection), the box
-infeed (a box each time the belt has moved one pitch) and one per box (box
-checkout). The scheduler is plain Python (:class:`Line`). Robots' cycle jitter is
-off. Box-belt positions come from the profile in closed form: in control segment
-k the drive ramps from the speed at k towards the executing command at a_drive,
-then holds; a plan at t reads the *committed* travel (segments up to
-floor(t) + d executed, later ones holding the newest command), a place checks the
-executed one. Tags: a product counts if detected at t >= 0, a box if it entered at
-t >= 0.
+infeed (a box each time the belt has moved one pitch; box n takes pattern n mod P)
+and one per box (box checkout). The scheduler is plain Python (:class:`Line`):
+robots in the order of x; a layer l + 1 of a box is started only when its layer l
+is placed or reserved with earlier place instants. Robots' cycle jitter is off.
+Box-belt positions come from the profile in closed form: in control segment k the
+drive ramps from the speed at k towards the executing command at a_drive, then
+holds; a plan at t reads the *committed* travel (segments up to floor(t) + d
+executed, later ones holding the newest command), a place checks the executed
+one. Tags: a product counts if detected at t >= 0, a box if it entered at t >= 0.
 
 Where machine.md is silent, the model's choices (each a plain reading of it):
 
 * a cycle starts no earlier than the plan that books it, and fits in any gap
   between the robot's bookings ("the earliest pick instant at which the robot is
-  free");
+  free"; ``Spec.gaps``; ``--no-gaps``: only after the robot's last booked cycle, the
+  JAX simulator's reading, an option for diagnosis);
 * an invalidated place is re-planned to the earliest instant, within the hold, at
   which a free slot of the robot's layer is in its window (the most downstream box
   first); a robot still holding then voids its next booked cycles that would
-  start before the new place (``Machine.hold_blocks``), whose products are
+  start before the new place (``Spec.hold_blocks``), whose products are
   unassigned again and retried. The default rule (``"pick"``, as the JAX
   simulator) is the one the calibration of machine.md keeps: the stricter
   reading breaks it (``results/hold_rule.md``);
+* every place of a layer l + 1 (not only its first) comes after every place of
+  layer l of that box, as planned (machine.md's rule for the top layer, read for
+  each layer above the bottom);
 * a place is checked against the executed position only; products planned in one
   instant are planned in SimPy's event order (detection order, new before retried).
 
-    python -m eval.peers.simpy_line LOG_DIR [--json OUT] [--hold-blocks {cycle,pick}]
+    python -m eval.peers.simpy_line LOG_DIR [--machine M] [--json OUT]
+        [--hold-blocks {cycle,pick}]
 
 prints, per trace, the JAX counters (``NAME.run.json``) next to the SimPy ones and
 exits 1 when a trace falls outside the tolerance: packed products within 1 %,
@@ -45,12 +55,11 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import copy
 import csv
 import dataclasses
-import functools
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -59,15 +68,12 @@ from pathlib import Path
 import simpy
 from tqdm import tqdm
 
+from packline import machine as pm
+
 HOLD_RULES = ("cycle", "pick")
 EPS = 1e-9  # time and position tolerance (s, m) of the event arithmetic
 PACKED_TOL = 0.01  # cross-check: packed products within 1 % of the JAX run
 BOX_TOL = 2  # cross-check: empty, partly filled, full boxes out within 2 each
-SCALARS = (
-    "v_product", "pick_half", "place_half", "plan_x", "product_checkout_x", "box_infeed_x",
-    "box_checkout_x", "box_pitch", "cycle_s", "pick_at_s", "cycle_cv", "hold_s", "a_drive",
-    "gamma_s", "delta_s",
-)  # fmt: skip
 # (counter, label, tolerance kind) of the cross-check table.
 ROWS = (
     ("products_packed", "products packed", "pct"),
@@ -80,54 +86,80 @@ ROWS = (
     ("products_replanned", "re-plans", None),
     ("products_rejected", "rejected", None),
 )
+MachineLike = str | os.PathLike | pm.Machine | None
 
 
-def default_params() -> dict:
-    """The reference machine's numbers, read from ``packline.env.make_params()``.
+def default_params(machine: MachineLike = None) -> dict:
+    """The numbers of a machine file (a shipped name, a path or a ``Machine``; None: the
+    reference), as :class:`Spec` names them.
 
     Returns:
-        dict of floats (``SCALARS``, ``dt``, ``control_s``), ``robot_x`` (list of 4
-        floats), ``robot_pattern`` and ``robot_layer`` (lists of 4 ints) and
-        ``slots_per_layer`` (int), and ``hold_blocks`` (``"pick"``; see
-        :class:`Machine`); a new dict at each call.
+        dict of floats (positions in m, times in s, speeds in m/s; ``dt`` and
+        ``control_s`` the tick and control step files are checked against), the
+        per-robot tuples ``robot_x``, ``robot_pattern``, ``robot_layer``, the counts
+        ``n_lanes``, ``n_layers``, ``n_patterns``, ``slots_per_layer``, and
+        ``hold_blocks`` (``"pick"``) and ``gaps`` (True; see :class:`Spec`); a new dict
+        at each call.
+
+    Raises:
+        packline.machine.MachineError: a bad machine file (its file, key and reason).
     """
-    return copy.deepcopy(_reference_params())
-
-
-@functools.cache
-def _reference_params() -> dict:
-    from packline import env
-
-    p = env.make_params()
-    out = {k: float(getattr(p, k)) for k in SCALARS}
-    out.update(
-        dt=float(p.cfg.dt),
-        control_s=float(p.cfg.control_s),
-        robot_x=[float(x) for x in p.robot_x],
-        robot_pattern=[int(x) for x in p.robot_pattern],
-        robot_layer=[int(x) for x in p.robot_layer],
-        slots_per_layer=int(p.slots_per_layer),
+    m = pm.load_machine(machine)
+    return dict(
+        name=m.name,
+        n_lanes=m.n_lanes,
+        v_product=m.v_product,
+        robot_x=tuple(m.robot_x),
+        robot_pattern=tuple(m.robot_pattern),
+        robot_layer=tuple(m.robot_layer),
+        pick_half=m.pick_half,
+        place_half=m.place_half,
+        plan_x=m.plan_x,
+        product_checkout_x=m.product_checkout_x,
+        box_infeed_x=m.box_infeed_x,
+        box_checkout_x=m.box_checkout_x,
+        box_pitch=m.pitch,
+        n_layers=m.n_layers,
+        n_patterns=m.n_patterns,
+        slots_per_layer=m.slots_per_layer,
+        cycle_s=m.cycle_s,
+        pick_at_s=m.pick_at_s,
+        cycle_cv=m.cycle_cv,
+        hold_s=m.hold_s,
+        a_drive=m.a_drive,
+        gamma_s=m.gamma_s,
+        delta_s=m.delta_s,
+        dt=pm.DT_S,
+        control_s=pm.CONTROL_S,
         hold_blocks="pick",
+        gaps=True,
     )
-    return out
 
 
 @dataclasses.dataclass(frozen=True)
-class Machine:
-    """The machine's numbers as the model uses them (s, m, m/s).
+class Spec:
+    """The machine's numbers as the model uses them (s, m, m/s), from its file.
 
     ``hold_blocks`` settles what machine.md leaves open: a robot holding a product
     past its planned place (a re-plan) runs into its next booked cycle. ``"pick"``
-    (the default, the JAX simulator's rule, ``packline.robots.picks``): a robot
-    holding a product cannot pick, so a booking whose pick comes before the
-    re-planned place is voided and its product unassigned again; the hand need only
-    be empty at the pick instant, so the cycle after a hold may run shorter.
-    ``"cycle"`` (the stricter reading of the 0.65-s cycle with the pick 0.3 s in): a
-    cycle cannot start while the robot holds. The stricter reading breaks the
-    calibration of machine.md (the baseline: up to 10 partly filled boxes on a trace
-    where it allows 3), so it is an option, not the default: ``results/hold_rule.md``.
+    (the default, the JAX simulator's rule): a robot holding a product cannot pick,
+    so a booking whose pick comes before the re-planned place is voided and its
+    product unassigned again; the hand need only be empty at the pick instant, so the
+    cycle after a hold may run shorter. ``"cycle"`` (the stricter reading of the
+    0.65-s cycle with the pick 0.3 s in): a cycle cannot start while the robot holds.
+    The stricter reading breaks the calibration of machine.md (the baseline: up to 10
+    partly filled boxes on a trace where it allows 3), so it is an option, not the
+    default: ``results/hold_rule.md``.
+
+    ``gaps`` reads "the earliest pick instant at which the robot is free": True (the
+    default), a cycle may fill a gap between the robot's booked cycles; False, a
+    robot's next cycle starts only after its last booked one (the JAX simulator's
+    reading, ``packline.scheduler``: its bookings are a queue in time order), an
+    option to measure what the reading is worth (``results/simpy_machines.md``).
     """
 
+    name: str
+    n_lanes: int
     v_product: float
     robot_x: tuple
     robot_pattern: tuple
@@ -139,6 +171,8 @@ class Machine:
     box_infeed_x: float
     box_checkout_x: float
     box_pitch: float
+    n_layers: int
+    n_patterns: int
     slots_per_layer: int
     cycle_s: float
     pick_at_s: float
@@ -150,33 +184,45 @@ class Machine:
     dt: float
     control_s: float
     hold_blocks: str = "pick"
+    gaps: bool = True
 
     @property
     def delay_steps(self) -> int:
         """d = (gamma + delta) / dk: a command chosen at k executes at k + d."""
         return round((self.gamma_s + self.delta_s) / self.control_s)
 
+    @property
+    def box_size(self) -> int:
+        """Products of a full box, L x S."""
+        return self.n_layers * self.slots_per_layer
 
-def machine_of(params: dict | None = None) -> Machine:
-    """The :class:`Machine` of ``params`` (any subset of :func:`default_params`).
+
+def machine_of(params: dict | None = None, machine: MachineLike = None) -> Spec:
+    """The :class:`Spec` of a machine file with ``params`` (any subset of
+    :func:`default_params`'s keys) overriding its numbers.
 
     Raises:
+        packline.machine.MachineError: a bad machine file.
         ValueError: an unknown key, jitter switched on, or numbers the model cannot run.
     """
-    values = default_params()
+    values = default_params(machine)
     unknown = set(params or {}) - set(values)
     if unknown:
         raise ValueError(f"unknown machine parameter(s) {', '.join(sorted(unknown))}")
     values.update(params or {})
     for k in ("robot_x", "robot_pattern", "robot_layer"):
         values[k] = tuple(values[k])
-    m = Machine(**values)
+    m = Spec(**values)
     if m.hold_blocks not in HOLD_RULES:
         raise ValueError(f"hold_blocks must be one of {HOLD_RULES}, got {m.hold_blocks!r}")
     if m.cycle_cv != 0.0:
         raise ValueError("the SimPy model runs without cycle jitter (cycle_cv must be 0)")
     if not len(m.robot_x) == len(m.robot_pattern) == len(m.robot_layer):
         raise ValueError("robot_x, robot_pattern and robot_layer must have one entry per robot")
+    if not (set(m.robot_layer) <= set(range(m.n_layers))) or not (
+        set(m.robot_pattern) <= set(range(m.n_patterns))
+    ):
+        raise ValueError("a robot's layer or pattern is outside the machine's layers or patterns")
     d = (m.gamma_s + m.delta_s) / m.control_s
     if abs(d - round(d)) > 1e-6 or d < 0:
         raise ValueError(f"gamma + delta must be a whole number of control steps, got {d}")
@@ -282,7 +328,7 @@ class Belt:
         return (self.k0 + h) * self.dk + _ramp_inverse(self.v[h], self.c[h - 1], self.a, dx)
 
 
-def belt_of(rows: list[tuple], m: Machine, where: str = "profile") -> Belt:
+def belt_of(rows: list[tuple], m: Spec, where: str = "profile") -> Belt:
     """Build the :class:`Belt` of profile rows ``(step, command, executing, speed)``.
 
     Segments n .. n - 1 + d execute the last d commands (chosen before the run
@@ -334,14 +380,17 @@ class Product:
 
 
 class Box:
-    """A box on the box belt: placed counts and reserved place instants per layer."""
+    """A box on the box belt: placed counts and reserved place instants per layer.
 
-    __slots__ = ("n", "warm", "placed", "reserved", "out")
+    Box ``n`` (the n-th since the run's first instant) takes pattern n mod P.
+    """
 
-    def __init__(self, n: int, t_in: float):
-        self.n, self.warm, self.out = n, t_in < 0.0, False
-        self.placed = [0, 0]
-        self.reserved = [{}, {}]  # layer -> {product id: planned place instant}
+    __slots__ = ("n", "pattern", "warm", "placed", "reserved", "out")
+
+    def __init__(self, n: int, t_in: float, m: Spec):
+        self.n, self.pattern, self.warm, self.out = n, n % m.n_patterns, t_in < 0.0, False
+        self.placed = [0] * m.n_layers
+        self.reserved = [{} for _ in range(m.n_layers)]  # layer -> {product id: place instant}
 
 
 class Booking:
@@ -349,7 +398,7 @@ class Booking:
 
     __slots__ = ("robot", "product", "box", "start", "pick", "place", "latest", "process")
 
-    def __init__(self, robot, product, box, pick: float, place: float, m: Machine):
+    def __init__(self, robot, product, box, pick: float, place: float, m: Spec):
         self.robot, self.product, self.box = robot, product, box
         self.start, self.pick, self.place = pick - m.pick_at_s, pick, place
         self.latest = place + m.hold_s  # the longest hold waiting for a slot
@@ -361,7 +410,7 @@ class Robot:
 
     __slots__ = ("r", "x", "pattern", "layer", "bookings")
 
-    def __init__(self, r: int, m: Machine):
+    def __init__(self, r: int, m: Spec):
         self.r, self.x = r, m.robot_x[r]
         self.pattern, self.layer = m.robot_pattern[r], m.robot_layer[r]
         self.bookings: list[Booking] = []  # by start, never overlapping
@@ -378,7 +427,7 @@ class Line:
         "boxes_entered", "full", "empty", "partial", "bumped",
     )  # fmt: skip
 
-    def __init__(self, env: simpy.Environment, m: Machine, belt: Belt):
+    def __init__(self, env: simpy.Environment, m: Spec, belt: Belt):
         self.env, self.m, self.belt = env, m, belt
         self.robots = [Robot(r, m) for r in range(len(m.robot_x))]
         self.boxes: list[Box] = []  # in the machine, most downstream first
@@ -396,6 +445,8 @@ class Line:
         m = self.m
         hi = p.t + (robot.x + m.pick_half) / m.v_product
         t = max(p.t + (robot.x - m.pick_half) / m.v_product, now + m.pick_at_s)
+        if not m.gaps and robot.bookings:
+            t = max(t, max(b.place for b in robot.bookings) + m.pick_at_s)
         for b in robot.bookings:
             if t - m.pick_at_s < b.place - EPS and t - m.pick_at_s + m.cycle_s > b.start + EPS:
                 t = b.place + m.pick_at_s
@@ -409,11 +460,11 @@ class Line:
         hi = self.belt.predicted_time_of(base + robot.x + m.place_half + EPS, now)
         return lo, hi
 
-    def bottom_ready(self, box: Box) -> float | None:
-        """The instant after which the bottom layer counts as placed or reserved
-        (its last reserved place), or None while a bottom slot is free."""
-        res = box.reserved[0]
-        if box.placed[0] + len(res) < self.m.slots_per_layer:
+    def layer_ready(self, box: Box, layer: int) -> float | None:
+        """The instant after which ``layer`` of ``box`` counts as placed or reserved (its
+        last reserved place; -inf when all placed), or None while one of its slots is free."""
+        res = box.reserved[layer]
+        if box.placed[layer] + len(res) < self.m.slots_per_layer:
             return None
         return max(res.values(), default=-math.inf)
 
@@ -421,13 +472,13 @@ class Line:
         """The most downstream box of the robot's pattern with a free slot in its layer
         that lies in its place window at an instant of [lo, hi] (the earliest one).
 
-        A top layer needs the bottom placed or reserved with earlier place instants. A
-        layer not yet started is not chosen while an older box, in the window at that
+        A layer l > 0 needs layer l - 1 placed or reserved with earlier place instants.
+        A layer not yet started is not chosen while an older box, in the window at that
         instant, still has a free slot there (the box nearest checkout first).
         """
         now, layer, blockers = self.env.now, robot.layer, []
         for box in self.boxes:
-            if box.n % 2 != robot.pattern:
+            if box.pattern != robot.pattern:
                 continue
             if box.placed[layer] + len(box.reserved[layer]) >= self.m.slots_per_layer:
                 continue
@@ -438,10 +489,10 @@ class Line:
             started = box.placed[layer] > 0 or bool(box.reserved[layer])
             if not started and any(a - EPS <= t <= b + EPS for a, b in blockers):
                 continue
-            if layer == 1:
-                ready = self.bottom_ready(box)
+            if layer > 0:
+                ready = self.layer_ready(box, layer - 1)
                 if ready is not None and ready >= t - EPS and ready + 1e-6 <= end:
-                    t = ready + 1e-6  # a re-plan may wait for the bottom
+                    t = ready + 1e-6  # a re-plan may wait for the layer below
                 if ready is None or ready >= t - EPS:
                     blockers.append((t_in, t_out))
                     continue
@@ -449,8 +500,8 @@ class Line:
         return None
 
     def plan(self, p: Product) -> bool:
-        """Plan a product at the planning point (or a retry): R1..R4 in order, the
-        earliest free pick instant, a place at the end of that cycle."""
+        """Plan a product at the planning point (or a retry): the robots in the order of
+        x, the earliest free pick instant, a place at the end of that cycle."""
         now, m = self.env.now, self.m
         for robot in self.robots:
             pick = self.earliest_pick(robot, p, now)
@@ -523,7 +574,7 @@ class Line:
         box.out = True
         self.boxes.remove(box)
         full = sum(box.placed)
-        kind = "empty" if full == 0 else "full" if full >= 2 * self.m.slots_per_layer else "partial"
+        kind = "empty" if full == 0 else "full" if full >= self.m.box_size else "partial"
         self.tally(kind, box.warm)
 
 
@@ -580,7 +631,7 @@ def box_infeed(env: simpy.Environment, line: Line, end: float):
         if t >= end:
             return
         yield env.timeout(max(t - env.now, 0.0))
-        box = Box(n, t)
+        box = Box(n, t, line.m)
         line.boxes.append(box)
         line.tally("boxes_entered", box.warm)
         env.process(box_life(env, line, box))
@@ -611,8 +662,12 @@ def _csv_rows(path: Path, need: tuple[str, ...]) -> list[dict]:
         raise ValueError(f"{path}: {err.strerror}") from None
 
 
-def read_detections(path: str | Path) -> list[tuple[float, int]]:
+def read_detections(path: str | Path, n_lanes: int = 2) -> list[tuple[float, int]]:
     """``(time_s, lane)`` of every row of a detection log (``time_s,lane``), in order.
+
+    Args:
+        path: the CSV file.
+        n_lanes: the machine's lanes; a row's lane must be 0 .. n_lanes - 1.
 
     Raises:
         ValueError: a missing file or column, a bad row (with its line), unsorted times.
@@ -625,8 +680,10 @@ def read_detections(path: str | Path) -> list[tuple[float, int]]:
             t, lane = float(r["time_s"]), int(r["lane"])
         except (TypeError, ValueError):
             raise ValueError(f"{path}, line {line}: bad time_s or lane") from None
-        if not math.isfinite(t) or lane not in (0, 1) or (out and t < out[-1][0]):
-            raise ValueError(f"{path}, line {line}: time not finite or unsorted, or lane not 0/1")
+        if not math.isfinite(t) or not 0 <= lane < n_lanes or (out and t < out[-1][0]):
+            raise ValueError(
+                f"{path}, line {line}: time not finite or unsorted, or lane not in 0..{n_lanes - 1}"
+            )
         out.append((t, lane))
     return out
 
@@ -661,16 +718,35 @@ def run_options(profile_csv: str | Path) -> dict:
     return json.loads(meta.read_text()) if meta.is_file() else {}
 
 
-def _inputs(detections_csv, profile_csv, params: dict | None):
+def run_machine(opts: dict, machine: MachineLike = None, where: str = "run log") -> MachineLike:
+    """The machine a run log replays on: ``machine``, else the one its ``run.json`` names
+    (``eval.run`` writes ``machine`` for every machine but the reference).
+
+    Raises:
+        ValueError: ``machine`` is not the one the run log names.
+        packline.machine.MachineError: a bad machine file.
+    """
+    logged = opts.get("machine")
+    if machine is None:
+        return logged
+    name = pm.load_machine(machine).name
+    if opts and name != (logged or pm.DEFAULT_MACHINE):
+        raise ValueError(
+            f"{where}: a run of machine '{logged or pm.DEFAULT_MACHINE}', not of '{name}'"
+        )
+    return machine
+
+
+def _inputs(detections_csv, profile_csv, params: dict | None, machine: MachineLike = None):
     """Parse and check a run log's inputs: (machine, belt, detections)."""
     params = dict(params or {})
     opts = run_options(profile_csv)
     for ours, theirs in (("gamma_s", "gamma_s"), ("delta_s", "delta_s"), ("dt", "dt_s")):
         if ours not in params and theirs in opts:
             params[ours] = float(opts[theirs])
-    m = machine_of(params)
+    m = machine_of(params, run_machine(opts, machine, str(profile_csv)))
     belt = belt_of(read_profile_rows(profile_csv), m, str(profile_csv))
-    det = read_detections(detections_csv)
+    det = read_detections(detections_csv, m.n_lanes)
     if det and det[0][0] < belt.k0 * m.control_s - EPS:
         raise ValueError(f"{detections_csv}: a detection before the profile's first step")
     return m, belt, det
@@ -679,7 +755,7 @@ def _inputs(detections_csv, profile_csv, params: dict | None):
 # ---------------------------------------------------------------- the run
 
 
-def _run(m: Machine, belt: Belt, detections: list[tuple[float, int]]) -> Line:
+def _run(m: Spec, belt: Belt, detections: list[tuple[float, int]]) -> Line:
     """Simulate from the warm-up's first instant to the end of the replayed part."""
     env = simpy.Environment(initial_time=belt.k0 * m.control_s)
     line = Line(env, m, belt)
@@ -730,7 +806,9 @@ def _summary(line: Line) -> dict:
     )
 
 
-def simulate(detections_csv, profile_csv, params: dict | None = None) -> dict:
+def simulate(
+    detections_csv, profile_csv, params: dict | None = None, machine: MachineLike = None
+) -> dict:
     """Replay a run log open-loop on the SimPy model; its Table I counters.
 
     Args:
@@ -741,6 +819,8 @@ def simulate(detections_csv, profile_csv, params: dict | None = None) -> dict:
         params: machine numbers overriding :func:`default_params` (a subset). Where
             ``gamma_s``, ``delta_s`` or ``dt`` are not given, the ``NAME.run.json``
             beside the profile gives them, when there is one.
+        machine: the machine file (a shipped name, a path or a ``Machine``); None:
+            the one the ``NAME.run.json`` names, the reference without one.
 
     Returns:
         dict of the run part's counters (the keys of ``eval.run``'s rows:
@@ -749,19 +829,27 @@ def simulate(detections_csv, profile_csv, params: dict | None = None) -> dict:
         products_replanned, products_rejected, ...) and ``conservation_ok``.
 
     Raises:
-        ValueError: unreadable inputs, or a profile that contradicts the machine.
+        ValueError: unreadable inputs, or a profile that contradicts the machine (or a
+            run log of another machine).
+        packline.machine.MachineError: a bad machine file.
     """
-    m, belt, det = _inputs(detections_csv, profile_csv, params)
+    m, belt, det = _inputs(detections_csv, profile_csv, params, machine)
     return _summary(_run(m, belt, det))
 
 
-def ms_per_sim_s(detections_csv, profile_csv, repeats: int = 3, params: dict | None = None):
+def ms_per_sim_s(
+    detections_csv,
+    profile_csv,
+    repeats: int = 3,
+    params: dict | None = None,
+    machine: MachineLike = None,
+):
     """Wall milliseconds per simulated second of one line (median of ``repeats``).
 
     As ``eval.run`` times the JAX simulator: a whole run (the warm-up included)
     divided by the replayed seconds; reading the CSVs is left out.
     """
-    m, belt, det = _inputs(detections_csv, profile_csv, params)
+    m, belt, det = _inputs(detections_csv, profile_csv, params, machine)
     times = []
     for _ in range(max(int(repeats), 1)):
         t0 = time.perf_counter()
@@ -787,10 +875,11 @@ def tolerance_failures(jax: dict, ours: dict) -> list[str]:
     return bad
 
 
-def check_one(run_json: Path, params: dict | None = None) -> dict:
+def check_one(run_json: Path, params: dict | None = None, machine: MachineLike = None) -> dict:
     """Cross-check the run of one ``NAME.run.json`` (its detections and profile beside it).
 
-    ``params`` override the machine numbers (the run's delays and tick are its own).
+    ``params`` override the machine numbers (the run's delays and tick are its own);
+    ``machine`` is the run's machine file (None: the one the run log names).
     """
     name = run_json.name.removesuffix(".run.json")
     opts = json.loads(run_json.read_text())
@@ -799,7 +888,7 @@ def check_one(run_json: Path, params: dict | None = None) -> dict:
     params = dict(params or {})
     params.update(gamma_s=float(opts["gamma_s"]), delta_s=float(opts["delta_s"]))
     params["dt"] = float(opts["dt_s"])
-    m, belt, detections = _inputs(det, prof, params)
+    m, belt, detections = _inputs(det, prof, params, machine)
     t0 = time.perf_counter()
     line = _run(m, belt, detections)
     wall = time.perf_counter() - t0
@@ -811,8 +900,10 @@ def check_one(run_json: Path, params: dict | None = None) -> dict:
     bad = tolerance_failures(jax, ours)
     return dict(
         name=name,
+        machine=m.name,
         controller=opts.get("controller"),
         hold_blocks=m.hold_blocks,
+        gaps=m.gaps,
         gamma_s=params["gamma_s"],
         delta_s=params["delta_s"],
         dt_s=params["dt"],
@@ -826,13 +917,17 @@ def check_one(run_json: Path, params: dict | None = None) -> dict:
     )
 
 
-def cross_check(log_dir, params: dict | None = None, progress: bool = False) -> list[dict]:
+def cross_check(
+    log_dir, params: dict | None = None, progress: bool = False, machine: MachineLike = None
+) -> list[dict]:
     """The SimPy counters next to the JAX ones for every ``*.run.json`` in ``log_dir``.
 
     Args:
-        log_dir: a folder written by ``python -m eval.run --log``.
+        log_dir: a folder written by ``python -m eval.run [--machine M] --log``.
         params: machine numbers for the SimPy model (see :func:`simulate`).
         progress: a tqdm bar on stderr.
+        machine: the runs' machine file (a shipped name, a path or a ``Machine``);
+            None: the one each run log names (the reference without one).
 
     Returns:
         One dict per trace (sorted by name): ``name``, ``controller``, ``jax``,
@@ -841,21 +936,24 @@ def cross_check(log_dir, params: dict | None = None, progress: bool = False) -> 
         filled and full boxes out within 2 each.
 
     Raises:
-        ValueError: no run log in the folder, or one that cannot be read.
+        ValueError: no run log in the folder, one that cannot be read, or one of
+            another machine than ``machine``.
+        packline.machine.MachineError: a bad machine file.
     """
     metas = sorted(Path(log_dir).glob("*.run.json"))
     if not metas:
         raise ValueError(f"{log_dir}: no *.run.json (write one with python -m eval.run --log DIR)")
     bar = tqdm(metas, desc="simpy", disable=not progress, file=sys.stderr)
-    return [check_one(p, params) for p in bar]
+    return [check_one(p, params, machine) for p in bar]
 
 
 def format_check(row: dict) -> str:
     """One trace's table: JAX, SimPy, difference and tolerance per counter."""
     verdict = "pass" if row["passed"] else "FAIL (" + ", ".join(row["failures"]) + ")"
     head = (
-        f"{row['name']}  {row['controller']}  gamma={row['gamma_s']:g} s  "
-        f"delta={row['delta_s']:g} s  dt={row['dt_s']:g} s  hold_blocks={row['hold_blocks']}: "
+        f"{row['name']}  {row['machine']}  {row['controller']}  gamma={row['gamma_s']:g} s  "
+        f"delta={row['delta_s']:g} s  dt={row['dt_s']:g} s  hold_blocks={row['hold_blocks']}"
+        f"{'' if row['gaps'] else '  gaps=off'}: "
         f"{verdict}"
     )
     lines = [head, f"  {'counter':<24}{'JAX':>8}{'SimPy':>8}{'diff':>7}  tolerance"]
@@ -877,6 +975,13 @@ def parser() -> argparse.ArgumentParser:
         prog="python -m eval.peers.simpy_line", description=__doc__.split("\n")[0]
     )
     p.add_argument("log_dir", metavar="LOG_DIR", help="a folder written by eval.run --log")
+    p.add_argument(
+        "--machine",
+        metavar="FILE_OR_NAME",
+        default=None,
+        help="the runs' machine file or shipped name (default: the one each run log names; "
+        "the reference without one); a run of another machine is refused",
+    )
     p.add_argument("--json", metavar="OUT", help="write the rows as JSON")
     p.add_argument(
         "--hold-blocks",
@@ -886,6 +991,12 @@ def parser() -> argparse.ArgumentParser:
         "JAX simulator's rule, the one machine.md's calibration keeps; default) or its "
         "next cycle's start (stricter; see results/hold_rule.md)",
     )
+    p.add_argument(
+        "--no-gaps",
+        action="store_true",
+        help="a robot's next cycle only after its last booked one (the JAX simulator's "
+        "reading; default: a cycle may fill a gap between bookings)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -894,7 +1005,10 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
         rows = cross_check(
-            args.log_dir, dict(hold_blocks=args.hold_blocks), progress=not args.no_progress
+            args.log_dir,
+            dict(hold_blocks=args.hold_blocks, gaps=not args.no_gaps),
+            progress=not args.no_progress,
+            machine=args.machine,
         )
     except (ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -1,5 +1,6 @@
 """The SimPy reference model: hand-built cases with known outcomes, and the cross-check
-against the JAX simulator on a short replayed trace."""
+against the JAX simulator on a short replayed trace (the reference: baseline and counterff;
+every other shipped machine: one controller on the first 120 s of one validation-kind trace)."""
 
 import json
 from pathlib import Path
@@ -11,6 +12,8 @@ import simpy
 import packline
 from eval import run as er
 from eval.peers import simpy_line as sl
+from packline import traces as tr
+from packline.machine import load_machine, machine_names
 
 W = 60  # warm-up steps of the hand-built logs
 VALIDATION = Path(packline.__file__).parent / "data" / "validation"
@@ -39,11 +42,11 @@ def _detections(path, times_lanes, dt=0.05):
     return path
 
 
-def _steady(rate_per_min, t0, t1, seed=0, jitter=0.03):
-    """Both lanes' detections in [t0, t1) at a steady rate with a few % of jitter."""
+def _steady(rate_per_min, t0, t1, seed=0, jitter=0.03, lanes=2):
+    """Every lane's detections in [t0, t1) at a steady rate with a few % of jitter."""
     rng = np.random.default_rng(seed)
     out = []
-    for lane in (0, 1):
+    for lane in range(lanes):
         t = t0 + rng.uniform(0.0, 0.4)
         while t < t1:
             out.append((t, lane))
@@ -163,7 +166,7 @@ def test_a_hold_past_the_next_cycle_start_voids_that_cycle(rule, bumped):
     belt = sl.belt_of([(k, MATCHED, MATCHED, MATCHED) for k in range(-1, 20)], m)
     env = simpy.Environment()
     line = sl.Line(env, m, belt)
-    box = sl.Box(0, 0.0)
+    box = sl.Box(0, 0.0, m)
     line.boxes.append(box)
     robot, a, b = line.robots[0], sl.Product(0, 0.0, 0), sl.Product(1, 0.65, 0)
     line.products += [a, b]
@@ -181,3 +184,108 @@ def test_a_hold_past_the_next_cycle_start_voids_that_cycle(rule, bumped):
     assert line.count["bumped"][0] == bumped
     assert (second in robot.bookings) == (bumped == 0)
     assert b.state == ("held" if bumped == 0 else "booked")  # bumped: re-planned elsewhere
+
+
+# ------------------------------------------------------------------ other machines
+
+
+def test_the_model_reads_every_shipped_machine_file():
+    for name in machine_names():
+        m, spec = load_machine(name), sl.machine_of(machine=name)
+        assert (spec.name, spec.n_lanes, spec.n_layers, spec.n_patterns) == (
+            m.name,
+            m.n_lanes,
+            m.n_layers,
+            m.n_patterns,
+        )
+        assert (spec.robot_x, spec.robot_layer, spec.robot_pattern) == (
+            m.robot_x,
+            m.robot_layer,
+            m.robot_pattern,
+        )
+        assert (spec.box_pitch, spec.box_checkout_x, spec.product_checkout_x) == (
+            m.pitch,
+            m.box_checkout_x,
+            m.product_checkout_x,
+        )
+        assert spec.delay_steps == round(m.gamma_s + m.delta_s)
+    assert sl.machine_of(machine=load_machine("tall")).box_size == 12  # a Machine, 3 x 4
+
+
+@pytest.mark.parametrize("name, seconds", [("tray", 200.0), ("tall", 150.0)])
+def test_steady_inflow_at_the_matched_speed_fills_every_box(tmp_path, name, seconds):
+    m = load_machine(name)
+    det = _detections(tmp_path / "s.detections.csv", _steady(127.5, -W, seconds, lanes=m.n_lanes))
+    cmds = [0.998 * m.matched_speed] * (W + int(seconds))
+    d = round(m.gamma_s + m.delta_s)
+    res = sl.simulate(det, _profile(tmp_path / "s.profile.csv", cmds, d=d), machine=name)
+    assert res["lost_empty_boxes"] == 0 and res["lost_partial_boxes"] == 0
+    assert res["full_boxes_out"] == res["boxes_out"] > 20
+    assert res["performance_pct"] >= 99.5 and res["places_invalidated"] == 0
+    assert _balanced(res)
+
+
+def test_a_layer_is_started_only_on_a_complete_layer_below():
+    """tall (3 layers of 4): R3 (layer 1) and R5 (layer 2) of pattern 0 at 40 s, boxes 6
+    and 0 in their place windows (the belt at 0.142 m/s from travel 0 at -1 s)."""
+    m = sl.machine_of(machine="tall")
+    v = m.box_pitch * 2 * 127.5 / 60 / 12
+    belt = sl.belt_of([(k, v, v, v) for k in range(-1, 60)], m)
+    line = sl.Line(simpy.Environment(initial_time=40.0), m, belt)
+    r3, r5 = line.robots[2], line.robots[4]
+    assert (r3.layer, r3.pattern, r5.layer, r5.pattern) == (1, 0, 2, 0)
+    low, high = sl.Box(6, 0.0, m), sl.Box(0, 0.0, m)
+    line.boxes = [high, low]  # most downstream first
+    assert line.choose_box(r3, 40.0, 40.0) is None  # layer 0 of box 6 not started
+    low.placed[0], low.reserved[0] = 3, {7: 41.0}
+    assert line.choose_box(r3, 40.0, 40.0) is None  # its last slot is placed after 40 s
+    low.reserved[0] = {7: 39.5}
+    assert line.choose_box(r3, 40.0, 40.0) == (low, 40.0)
+    high.placed = [4, 3, 0]
+    assert line.choose_box(r5, 40.0, 40.0) is None  # layer 1 of box 0 has a free slot
+    high.placed = [4, 4, 0]
+    assert line.choose_box(r5, 40.0, 40.0) == (high, 40.0)
+    assert line.choose_box(line.robots[3], 40.0, 40.0) is None  # pattern 1: neither box
+
+
+def test_a_lane_the_machine_lacks_and_a_log_of_another_machine_are_refused(tmp_path):
+    det = _detections(tmp_path / "s.detections.csv", [(0.0, 0), (1.0, 1)])
+    assert len(sl.read_detections(det)) == 2
+    with pytest.raises(ValueError, match=r"lane not in 0\.\.0"):
+        sl.read_detections(det, n_lanes=1)
+    assert sl.run_machine({"machine": "tray"}) == "tray"
+    assert sl.run_machine({}, "wide") == "wide"  # no run.json: the machine given
+    with pytest.raises(ValueError, match="a run of machine 'tray', not of 'wide'"):
+        sl.run_machine({"machine": "tray"}, "wide")
+    with pytest.raises(ValueError, match="a run of machine 'reference', not of 'tall'"):
+        sl.run_machine({"gamma_s": 1.0}, "tall")  # eval.run names no machine on the reference
+
+
+SHORT_S = 120.0  # the replayed head of each machine's first validation-kind trace
+# One short run per machine besides the reference, both models: the baseline, but on wide
+# counterff: there the baseline's re-plans disagree beyond tolerance for two readings in
+# which the JAX line departs from machine.md (results/simpy_machines.md), measured there.
+SHORT_RUNS = [("tray", "baseline"), ("wide", "counterff"), ("tall", "baseline")]
+
+
+@pytest.fixture(scope="module", params=SHORT_RUNS, ids=[m for m, _ in SHORT_RUNS])
+def machine_log(request, tmp_path_factory):
+    """eval.run --log for one controller on the first 120 s of a machine's scenario_1."""
+    name, controller = request.param
+    root = tmp_path_factory.mktemp(f"simpy_{name}")
+    path = tr.suite_trace_paths("validation", name)[0]
+    lines = path.read_text().splitlines()
+    keep = [ln for ln in lines[1:] if float(ln.split(",")[0]) < SHORT_S]
+    trace = root / "short.csv"
+    trace.write_text("\n".join([lines[0], *keep]) + "\n")
+    argv = ["--machine", name, "--controller", controller, "--trace", str(trace)]
+    assert er.main([*argv, "--log", str(root / "log"), "--no-progress", "--repeats", "0"]) == 0
+    return name, root / "log"
+
+
+def test_cross_check_agrees_with_the_jax_line_on_every_machine(machine_log):
+    name, folder = machine_log
+    (row,) = sl.cross_check(folder)  # the machine the run log names
+    assert row["machine"] == name and row["simpy"]["conservation_ok"]
+    assert row["jax"]["products_packed"] > 200
+    assert row["passed"], sl.format_check(row)
