@@ -16,6 +16,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 
+from eval import engineered_specs as es
 from eval import profile_search
 from eval.profile_log import read_profile
 from packline import controllers as pc
@@ -78,11 +79,15 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
     ``bound[:GENERATIONS[:POPULATION]]`` is the searched bound of each trace
     (:mod:`eval.profile_search`), with the shipped policy's delays.
     ``rl`` alone is the policy shipped for ``machine`` (a shipped machine's name).
+    ``counterff:lp``, ``counterff:fb`` and ``mpc`` are the engineered controllers,
+    their parameters in the string (:mod:`eval.engineered_specs`; bare: the presets).
 
     Raises:
         ValueError: for an unknown controller, a bad speed or lead, or a missing
             policy or profile file.
     """
+    if es.kind_of(spec) is not None:
+        return _engineered(spec)
     kind, _, arg = spec.partition(":")
     if kind == "baseline" and not arg:
         return ControllerSpec("baseline", "baseline", lambda p: pc.baseline(), 0.0, {})
@@ -104,8 +109,10 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
         return _bound(arg)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
-        "feedforward[:WINDOW_S], counterff, "
-        "rl[:PATH], oracle[:LEAD_S[:FACTOR]], profile:FILE or bound[:GENERATIONS[:POPULATION]]"
+        "feedforward[:WINDOW_S], counterff, counterff:lp[:tau=S][:rate=X][:window=S], "
+        "counterff:fb[:kp=K][:ref=E][:tau=S][:rate=X][:window=S], mpc[:candidates=N][:horizon=S]"
+        "[:spread=V][:seg=S], rl[:PATH], oracle[:LEAD_S[:FACTOR]], profile:FILE or "
+        "bound[:GENERATIONS[:POPULATION]]"
     )
 
 
@@ -118,6 +125,14 @@ def _number(text: str, default: float, lo: float, hi: float, what: str) -> float
     if not lo <= x <= hi:  # also refuses NaN
         raise ValueError(f"{what} {x:g} is out of range [{lo:g}, {hi:g}]")
     return x
+
+
+def _engineered(spec: str) -> ControllerSpec:
+    """``counterff:lp``, ``counterff:fb`` or ``mpc`` with its parameters
+    (:mod:`eval.engineered_specs`), at ``counterff``'s planned delay."""
+    kind, name, _, values = es.parse_values(spec)
+    es.make(kind, values)  # refuses bad values now, not at the first replay
+    return ControllerSpec(name, kind, lambda p: es.make(kind, values), None, {})
 
 
 def _oracle(arg: str) -> ControllerSpec:
