@@ -102,7 +102,8 @@ def test_readme_is_a_front_door_whose_headline_comes_from_results():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 200
     rows = _headline_rows(text)
-    assert [r[0].split("`")[1] for r in rows] == ["rl", "counterff", "baseline", "bound"]
+    names = ["rl", "counterff:fb", "counterff", "baseline", "bound"]
+    assert [r[0].split("`")[1] for r in rows] == names
     for row in rows:
         cited = row[-1].split("(", 1)[1].rstrip(")")
         doc = json.loads((ROOT / cited).read_text())
