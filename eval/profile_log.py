@@ -121,10 +121,18 @@ def write_run_log(folder: Path, row: dict, log: dict, params, action_of_speed) -
     ]
 
 
-def write_run_logs(folder: Path, rows: list[dict], logs: list[dict], dt: float, warmup_s: float):
-    """The run log of every replayed trace (:func:`write_run_log`), on the reference machine
-    at tick ``dt`` and warm-up ``warmup_s`` (its speed limits map speeds to actions)."""
-    params = env.make_params(EnvConfig(dt=dt, warmup_s=warmup_s))
+def write_run_logs(
+    folder: Path,
+    rows: list[dict],
+    logs: list[dict],
+    dt: float,
+    warmup_s: float,
+    machine: str = "reference",
+):
+    """The run log of every replayed trace (:func:`write_run_log`), on ``machine`` (a file
+    or shipped name) at tick ``dt`` and warm-up ``warmup_s`` (its speed limits map speeds
+    to actions)."""
+    params = env.make_params(EnvConfig(dt=dt, warmup_s=warmup_s), machine=machine)
     for row, log in zip(rows, logs):
         write_run_log(folder, row, log, params, lambda v: env.action_of_speed(v, params))
 

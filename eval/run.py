@@ -137,7 +137,7 @@ def main(argv=None) -> int:
         doc = {"scenarios": ev.rows, "summary": ev.summary}
         Path(args.json).write_text(json.dumps(doc, indent=2))
     if args.log:
-        write_run_logs(Path(args.log), ev.rows, ev.logs, args.dt, args.warmup)
+        write_run_logs(Path(args.log), ev.rows, ev.logs, args.dt, args.warmup, args.machine)
     if args.plot:
         for row, log in zip(ev.rows, ev.logs):
             speed_plot(
