@@ -141,11 +141,14 @@ def benchmark(
     )
 
 
-def _trainer_parts(config: PPOConfig):
+def _trainer_parts(config: PPOConfig, bare: bool = True):
     """The default trainer's state, a timed ``update(state) -> state`` (the one
-    ``python -m train.ppo`` runs, ``ppo.compiled_update``) and a timed ``env_roll(env_state)
-    -> env_state`` of the same lines (see :func:`trainer_benchmark`); both compile the
-    env's params in as constants."""
+    ``python -m train.ppo`` runs, ``ppo.compiled_update``), a timed ``env_roll(env_state)
+    -> env_state`` of the same lines as the rollout steps them (``rollout.step_lines`` in
+    ``config.env_one_at_a_time``'s layout, the trainer's inputs computed; see
+    :func:`trainer_benchmark`) and a timed ``bare_roll(env_state) -> env_state``: the same
+    lines and steps as :func:`benchmark` runs them one at a time (no trainer input; None
+    without ``bare``). All compile the env's params in as constants."""
     params = env.make_params(**config.env_kwargs)
     shards = ppo.line_shards(config)
     state = ppo.shard_state(jax.jit(lambda: ppo.init_train_state(config, env, params))(), config)
@@ -156,9 +159,8 @@ def _trainer_parts(config: PPOConfig):
 
     def steps(env_state, acts):
         def body(s, a):
-            s = jax.vmap(env.step, in_axes=(0, 0, None))(s, a, params)[0]
-            x = rollout.observe_lines(s, env=env, env_params=params, config=config)
-            return s, jnp.sum(x)
+            out = rollout.step_lines(s, a, env=env, env_params=params, config=config)
+            return out[0], jnp.sum(out[1])
 
         s, checks = jax.lax.scan(body, env_state, acts)
         return s, checks[None]  # [1, rollout_len] per device: nothing optimised away
@@ -167,35 +169,44 @@ def _trainer_parts(config: PPOConfig):
     roll = jax.jit(
         rollout.per_device_program(steps, shards, (spec, P(None, rollout.LINE_AXIS)), spec)
     )
+    mesh = Mesh(jax.devices()[:shards], (rollout.LINE_AXIS,))
+    each = _roll(params, config.rollout_len, mesh) if bare else None
+    line_actions = actions.T  # [N, rollout_len], as benchmark's
     return (
         state,
         lambda s: jax.block_until_ready(update(s)[0]),
         lambda es: jax.block_until_ready(roll(es, actions)[0]),
+        each and (lambda es: jax.block_until_ready(each(es, line_actions)[0])),
     )
 
 
-def trainer_benchmark(repeats: int, config=None, parts=None) -> dict:
+def trainer_benchmark(repeats: int, config=None, parts=None, bare: bool = True) -> dict:
     """Median wall time of one PPO update (`train.ppo.update_step`), compilation excluded.
 
     ``env_s`` times the env alone on the same lines: ``rollout_len`` control steps of
     fixed actions, the trainer's inputs (observation and privileged critic features)
-    computed, one program per device as the update's rollout runs it; no policy,
-    no resets.
+    computed, one program per device as the update's rollout runs it (vmapped, or one
+    at a time with ``config.env_one_at_a_time``); no policy, no resets. ``bare_env_s``
+    times the same lines and steps as :func:`benchmark` runs them one at a time (the
+    observation alone), the figure the rollout's env is held to.
 
     Args:
         repeats: timed updates after the compiling one.
         config: `PPOConfig` (default: the trainer's defaults).
         parts: :func:`_trainer_parts` of ``config``, already built (the bench shares
             one compiled update between this stage and the paired one).
+        bare: time the bare roll too (else ``bare_env_s`` is None).
     """
     config = config or PPOConfig()
-    state, update, env_roll = parts or _trainer_parts(config)
+    state, update, env_roll, bare_roll = parts or _trainer_parts(config, bare)
     wall, compile_s = _median_wall(update, state, repeats)
     env_s = _median_wall(env_roll, state.rollout.env_state, repeats)[0]
+    bare_s = bare_roll and _median_wall(bare_roll, state.rollout.env_state, repeats)[0]
     return dict(
         devices=ppo.line_shards(config),
         update_s=wall,
         env_s=env_s,
+        bare_env_s=bare_s,
         beyond_env_s=wall - env_s,
         compile_s=compile_s,
         env_steps_per_s=config.batch_size / wall,
@@ -204,46 +215,60 @@ def trainer_benchmark(repeats: int, config=None, parts=None) -> dict:
     )
 
 
-def paired_trainer_benchmark(updates: int, config=None, progress: bool = False, parts=None) -> dict:
+def paired_trainer_benchmark(
+    updates: int, config=None, progress: bool = False, parts=None, one_at_a_time: bool = False
+) -> dict:
     """Our PPO update and brax's, interleaved in one process (issue 26, item 1).
 
     brax's ``ppo.train`` runs ``updates`` training steps of the same config on the same
     line, as as many epochs (one update each) where ``updates`` is at most 10 or has a
     divisor from 2 to 10 (else brax rounds its epochs up to several updates, and each
     epoch's time is divided by its updates). After each of its epochs, outside its
-    timing, one of our updates and one env-alone roll (:func:`trainer_benchmark`'s
-    ``env_s``) are timed. So the three are measured in turns, minute by minute, and a
-    machine whose speed drifts slows all three alike. brax's first (compiling) epoch
-    and the turn after it are left out; ours compiles before brax starts.
+    timing, one of our updates, one env-alone roll (:func:`trainer_benchmark`'s
+    ``env_s``) and one bare one-at-a-time roll (its ``bare_env_s``) are timed. So
+    they are measured in turns, minute by minute, and a machine whose speed drifts
+    slows them alike. brax's first (compiling) epoch and the turn after it are left
+    out; ours compiles before brax starts.
 
     Args:
         updates: brax's training steps (at least 3).
         config: `PPOConfig` (default: the trainer's defaults).
         progress: brax's tqdm bar.
         parts: as for :func:`trainer_benchmark`.
+        one_at_a_time: brax's lines one after another (``MapWrapper``, our rollout's
+            layout of the env) in place of its ``VmapWrapper`` (as a user runs it).
 
     Returns:
-        dict: ``ours_update_s``, ``brax_update_s``, ``env_s`` (lists, one per turn), their
-        medians ``ours_s``, ``brax_s``, ``env_median_s``, and the env steps per second
-        of each (``ours_env_steps_per_s``, ``brax_env_steps_per_s``).
+        dict: ``ours_update_s``, ``brax_update_s``, ``env_s``, ``bare_env_s`` (lists, one
+        per turn), their medians ``ours_s``, ``brax_s``, ``env_median_s``,
+        ``bare_env_median_s``, the env steps per second of each
+        (``ours_env_steps_per_s``, ``brax_env_steps_per_s``) and ``one_at_a_time``.
     """
     from eval.peers import brax_ppo as brax_peer
 
     if updates < 3:
         raise ValueError(f"paired trainer timing needs at least 3 updates, got {updates}")
     config = config or PPOConfig()
-    state, update, env_roll = parts or _trainer_parts(config)
-    carry = {"train": update(state), "env": env_roll(state.rollout.env_state)}  # compiled
-    turns: dict = {"ours_update_s": [], "env_s": []}
+    state, update, env_roll, bare_roll = parts or _trainer_parts(config)
+    env_state = state.rollout.env_state
+    carry = {"train": update(state), "env": env_roll(env_state), "bare": bare_roll(env_state)}
+    timed = (("ours_update_s", "train", update), ("env_s", "env", env_roll))
+    timed += (("bare_env_s", "bare", bare_roll),)
+    turns: dict = {name: [] for name, _, _ in timed}
 
     def after_epoch(_row):
-        for name, key, fn in (("ours_update_s", "train", update), ("env_s", "env", env_roll)):
+        for name, key, fn in timed:
             t0 = time.perf_counter()
             carry[key] = fn(carry[key])
             turns[name].append(time.perf_counter() - t0)
 
     res = brax_peer.train_brax(
-        updates * config.batch_size, config.seed, progress, after_epoch, **_overrides(config)
+        updates * config.batch_size,
+        config.seed,
+        progress,
+        after_epoch,
+        one_at_a_time=one_at_a_time,
+        **_overrides(config),
     )
     rows = res["epochs"]  # cumulative steps and training time at each epoch's end
     out = dict(
@@ -253,13 +278,14 @@ def paired_trainer_benchmark(updates: int, config=None, progress: bool = False, 
             / (b["env_steps"] - a["env_steps"])
             for a, b in zip(rows[:-1], rows[1:])
         ],
-        ours_update_s=turns["ours_update_s"][1:],
-        env_s=turns["env_s"][1:],
+        **{name: turns[name][1:] for name in turns},
     )
     out.update(
         ours_s=statistics.median(out["ours_update_s"]),
         brax_s=statistics.median(out["brax_update_s"]),
         env_median_s=statistics.median(out["env_s"]),
+        bare_env_median_s=statistics.median(out["bare_env_s"]),
+        one_at_a_time=one_at_a_time,
     )
     out["ours_env_steps_per_s"] = config.batch_size / out["ours_s"]
     out["brax_env_steps_per_s"] = config.batch_size / out["brax_s"]
@@ -299,14 +325,18 @@ ONE_AT_A_TIME_COUNTS = ("1024", "4096")
 PAIRED_UPDATES = 10
 # The batched tick's hand-counted limit on 2 cores (results/tick_limit.md).
 TICK_LIMIT_SIM_S_PER_S = 117_000.0
-# (name, what it is, the run's figure key, ">=" or "<=", target); issue 26 and 25's targets.
+# (name, what it is, ">=" or "<=", target); issues 25, 26 and 38's targets.
 TARGETS = (
     ("sim_s_per_wall_s_1024", "simulated s per wall s at >= 1024 lines", ">=", 60_000.0),
+    ("tick_limit_fraction_1024", "1024 lines one at a time / the tick limit", ">=", 0.9),
     ("ms_per_sim_s_baseline", "ms per simulated s, one line, baseline", "<=", 0.25),
     ("ms_per_sim_s_rl", "ms per simulated s, one line, rl", "<=", 0.25),
     ("simpy_over_ours_baseline", "SimPy's time / ours, one line, baseline", ">=", 2.0),
     ("simpy_over_ours_rl", "SimPy's time / ours, one line, rl", ">=", 2.0),
-    ("train_ours_over_brax", "env steps per s, our PPO / brax's ppo.train", ">=", 1.05),
+    ("train_ours_over_brax", "env steps per s, our PPO / brax's (VmapWrapper)", ">=", 1.5),
+    ("train_ours_over_brax_each", "the same, brax on the one-at-a-time env", ">=", 1.05),
+    ("rollout_env_over_bare_env", "rollout's env s / the one-at-a-time env's", "<=", 1.5),
+    ("default_training_min", "default train.ppo, min (updates x update + compile)", "<=", 3.0),
     ("beyond_env_ours_over_brax", "update s beyond the env, ours / brax's", "<=", 1.0),
     ("deploy_numpy_action_us", "numpy policy runtime, median us per action", "<=", 50.0),
     ("deploy_round_trip_median_ms", "OPC UA lockstep round trip, median ms", "<=", 5.0),
@@ -324,8 +354,9 @@ def _peer(name: str, fn):
         return None
 
 
-def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> dict:
-    """Every figure of the table, in one run (see the module docstring)."""
+def measure(quick: bool, peers: bool, repeats: int, progress: bool = True, config=None) -> dict:
+    """Every figure of the table, in one run (see the module docstring); the trainer's
+    figures are ``config``'s (default: ``PPOConfig()``)."""
     steps = 5 if quick else 30
     trace = str(tr.suite_trace_paths("validation")[0])
     stages = [f"lines {n}" for n in LINE_COUNTS]
@@ -351,10 +382,11 @@ def measure(quick: bool, peers: bool, repeats: int, progress: bool = True) -> di
             out["ms_per_sim_s"][c] = r["ms_per_sim_s"]
             out["compile_s"][f"computation time {c}"] = r["compile_s"]
         next(it)
-        parts = _trainer_parts(PPOConfig())  # one compiled update for both trainer stages
+        parts = _trainer_parts(config or PPOConfig())  # one update for both trainer stages
         r = trainer_benchmark(1 if quick else repeats, parts=parts)
         out["train_env_steps_per_s"] = r["env_steps_per_s"]
         out["train_update_s"], out["train_env_s"] = r["update_s"], r["env_s"]
+        out["train_bare_env_s"] = r["bare_env_s"]
         out["train_beyond_env_s"] = r["beyond_env_s"]
         out["compile_s"]["trainer"] = r["compile_s"]
         next(it)
@@ -400,11 +432,13 @@ def _peers(it, tmp: str, trace: str, quick: bool, repeats: int, parts) -> dict:
     out["simpy_ms_per_sim_s"] = _peer("simpy", lambda: simpy_line.ms_per_sim_s(det, prof, repeats))
     next(it)
 
-    def brax_paired():
-        return paired_trainer_benchmark(3 if quick else PAIRED_UPDATES, parts=parts)
+    def brax_paired(each: bool):
+        n = 3 if quick else PAIRED_UPDATES
+        return paired_trainer_benchmark(n, parts=parts, one_at_a_time=each)
 
-    paired = _peer("brax", brax_paired)
+    paired = _peer("brax", lambda: brax_paired(False))  # as a user runs it: VmapWrapper
     out["trainer_paired"] = paired
+    out["trainer_paired_one_at_a_time"] = paired and _peer("brax", lambda: brax_paired(True))
     out["brax_train_env_steps_per_s"] = paired and paired["brax_env_steps_per_s"]
     next(it)
 
@@ -437,6 +471,10 @@ def ratios(r: dict) -> dict:
         brax_update = _div(ours_sps and r["train_update_s"] * ours_sps, brax_sps)  # same batch
         brax_beyond = None if brax_update is None else brax_update - r["train_env_s"]
         ours_beyond = r.get("train_beyond_env_s")
+    each = r.get("trainer_paired_one_at_a_time")
+    env_s, bare_s = r.get("train_env_s"), r.get("train_bare_env_s")
+    if paired and "bare_env_median_s" in paired:
+        env_s, bare_s = paired["env_median_s"], paired["bare_env_median_s"]
     return {
         "ms_per_sim_s_ours_over_simpy": _div(ms.get("baseline"), simpy),
         "ms_per_sim_s_ours_over_simpy_rl": _div(ms.get("rl"), simpy),
@@ -449,6 +487,8 @@ def ratios(r: dict) -> dict:
         "brax_update_s": brax_update,
         "brax_beyond_env_s": brax_beyond,
         "beyond_env_ours_over_brax": _div(ours_beyond, brax_beyond),
+        "train_ours_over_brax_one_at_a_time": each and _div(each["brax_s"], each["ours_s"]),
+        "rollout_env_over_bare_env": _div(env_s, bare_s),
     }
 
 
@@ -460,17 +500,33 @@ def _best_batched(r: dict) -> float:
     return max(v for k, v in figures if int(k) >= 1024)
 
 
+def default_training_min(r: dict):
+    """The default training's minutes as the run's figures predict them: its updates
+    times the update (in turns with brax where run) plus the update's compilation."""
+    paired = r.get("trainer_paired")
+    update_s = paired["ours_s"] if paired else r.get("train_update_s")
+    compile_s = (r.get("compile_s") or {}).get("trainer")
+    if update_s is None or compile_s is None:
+        return None
+    return (PPOConfig().num_updates * update_s + compile_s) / 60.0
+
+
 def _figure(r: dict, name: str):
     """The run's value of one target's figure (None where it was not measured)."""
     rt, dep = r["ratios"], r.get("deploy") or {}
     trip = dep.get("round_trip_ms") or {}
+    each_1024 = (r.get("sim_seconds_per_wall_second_one_at_a_time") or {}).get("1024")
     values = {
         "sim_s_per_wall_s_1024": _best_batched(r),
+        "tick_limit_fraction_1024": _div(each_1024, TICK_LIMIT_SIM_S_PER_S),
         "ms_per_sim_s_baseline": r["ms_per_sim_s"].get("baseline"),
         "ms_per_sim_s_rl": r["ms_per_sim_s"].get("rl"),
         "simpy_over_ours_baseline": rt["simpy_over_ours_baseline"],
         "simpy_over_ours_rl": rt["simpy_over_ours_rl"],
         "train_ours_over_brax": rt["train_env_steps_per_s_ours_over_brax"],
+        "train_ours_over_brax_each": rt.get("train_ours_over_brax_one_at_a_time"),
+        "rollout_env_over_bare_env": rt.get("rollout_env_over_bare_env"),
+        "default_training_min": default_training_min(r),
         "beyond_env_ours_over_brax": rt["beyond_env_ours_over_brax"],
         "deploy_numpy_action_us": (dep.get("action_us") or {}).get("numpy", {}).get("median_us"),
         "deploy_round_trip_median_ms": trip.get("median"),
@@ -522,13 +578,14 @@ def format_table(r: dict) -> str:
         f"{_fmt(r.get('train_update_s'), '.3f')} / {_fmt(r.get('train_env_s'), '.3f')} / "
         f"{_fmt(r.get('train_beyond_env_s'), '.3f')}"
     )
-    paired = r.get("trainer_paired")
-    if paired:
-        label = "update s in turns with brax: ours / brax's / env"
-        lines.append(
-            f"{label:<52} {paired['ours_s']:.3f} / {paired['brax_s']:.3f} / "
-            f"{paired['env_median_s']:.3f} (medians of {len(paired['ours_update_s'])})"
-        )
+    lines.append(
+        f"{'env s alone: as the rollout runs it / one at a time':<52} "
+        f"{_fmt(r.get('train_env_s'), '.3f')} / {_fmt(r.get('train_bare_env_s'), '.3f')}"
+    )
+    for key, brax in (("trainer_paired", "VmapWrapper"), ("trainer_paired_one_at_a_time", "map")):
+        paired = r.get(key)
+        if paired:
+            lines.append(_paired_line(paired, brax))
     two = r.get("two_processes")
     if two:
         label = "env steps per s, our PPO: 2 processes / 1 process"
@@ -565,6 +622,32 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
+def _paired_report(r: dict, layout: str) -> str:
+    """``--paired``'s lines: the medians, the ratios and every turn."""
+    n = len(r["ours_update_s"])
+    lines = [
+        f"PPO update of the defaults, in turns with brax's lines {layout} (median of {n}): "
+        f"ours {r['ours_s']:.3f} s, brax's {r['brax_s']:.3f} s, the env alone "
+        f"{r['env_median_s']:.3f} s (bare, one at a time: {r['bare_env_median_s']:.3f} s); "
+        f"ours / brax's env steps per s {r['brax_s'] / r['ours_s']:.3f}; beyond the env "
+        f"{r['ours_s'] - r['env_median_s']:.3f} s against {r['brax_s'] - r['env_median_s']:.3f} s"
+    ]
+    for a, b, e, x in zip(r["ours_update_s"], r["brax_update_s"], r["env_s"], r["bare_env_s"]):
+        lines.append(f"  turn: ours {a:.3f}  brax {b:.3f}  env {e:.3f}  bare env {x:.3f}")
+    return "\n".join(lines)
+
+
+def _paired_line(paired: dict, brax: str) -> str:
+    """One paired timing's medians: ours, brax's (its env layout), the env, the bare env."""
+    label = f"update s in turns with brax ({brax}): ours / brax's / env"
+    bare = paired.get("bare_env_median_s")
+    return (
+        f"{label:<52} {paired['ours_s']:.3f} / {paired['brax_s']:.3f} / "
+        f"{paired['env_median_s']:.3f} (bare env {_fmt(bare, '.3f')}; medians of "
+        f"{len(paired['ours_update_s'])})"
+    )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.split("\n")[0])
     p.add_argument("--lines", type=int, default=None, help="time this many lines alone")
@@ -588,6 +671,11 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="a fast smoke run (not the figures)")
     p.add_argument("--no-peers", action="store_true", help="leave SimPy, brax and SB3 out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--env-one-at-a-time",
+        action="store_true",
+        help="the trainer's rollout steps its lines one at a time (PPOConfig.env_one_at_a_time)",
+    )
     add_machine_arg(p)
     p.add_argument(
         "--line-time",
@@ -600,8 +688,9 @@ def main(argv=None) -> int:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
     if args.one_at_a_time and args.lines is None:
         p.error("--one-at-a-time times one figure: give --lines too")
+    config = PPOConfig(env_one_at_a_time=args.env_one_at_a_time)
     if args.trainer:
-        r = trainer_benchmark(args.repeats)
+        r = trainer_benchmark(args.repeats, config)
         print(
             f"PPO update of the defaults on {r['devices']} device(s): {r['update_s']:.2f} s "
             f"(median of {args.repeats}), {r['env_steps_per_s']:,.0f} env steps/s; "
@@ -612,17 +701,10 @@ def main(argv=None) -> int:
     if args.paired is not None:
         if args.paired < 3:
             p.error(f"--paired must be >= 3, got {args.paired}")
-        r = paired_trainer_benchmark(args.paired, progress=not args.no_progress)
-        n = len(r["ours_update_s"])
-        print(
-            f"PPO update of the defaults, in turns (median of {n}): ours {r['ours_s']:.3f} s, "
-            f"brax's {r['brax_s']:.3f} s, the env alone {r['env_median_s']:.3f} s; "
-            f"ours / brax's env steps per s {r['brax_s'] / r['ours_s']:.3f}; beyond the env "
-            f"{r['ours_s'] - r['env_median_s']:.3f} s against "
-            f"{r['brax_s'] - r['env_median_s']:.3f} s"
-        )
-        for a, b, e in zip(r["ours_update_s"], r["brax_update_s"], r["env_s"]):
-            print(f"  turn: ours {a:.3f}  brax {b:.3f}  env {e:.3f}")
+        parts = _trainer_parts(config)
+        for each, layout in ((False, "VmapWrapper"), (True, "one at a time")):
+            r = paired_trainer_benchmark(args.paired, config, not args.no_progress, parts, each)
+            print(_paired_report(r, layout))
         return 0
     if args.line_time is not None:
         trace = str(tr.suite_trace_paths("validation", load_machine(args.machine).name)[0])
@@ -650,7 +732,7 @@ def main(argv=None) -> int:
             f"{args.steps} s: {r['wall_s']:.2f} s; compilation {r['compile_s']:.1f} s apart)"
         )
         return 0
-    r = measure(args.quick, not args.no_peers, args.repeats, not args.no_progress)
+    r = measure(args.quick, not args.no_peers, args.repeats, not args.no_progress, config)
     print(format_table(r))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

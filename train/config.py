@@ -51,6 +51,7 @@ _LATE_DEFAULTS = {
     "mu_accel": 0.0,
     "prior_frames": 1,
     "machine": "reference",
+    "env_one_at_a_time": False,
 }
 # gamma_s and delta_s at this value mean the machine file's delays (resolved when the
 # config is made; a config always holds the numbers it trains with).
@@ -104,6 +105,10 @@ _HELP = {
     "reward: 0)",
     "seed": "PRNG seed (same seed -> same metrics on CPU)",
     "num_envs": "parallel lines",
+    "env_one_at_a_time": "the rollout steps each line in the one-line program (a lax.map: "
+    "single-kernel ticks with idle stages skipped; faster) where it vmaps them; the policy "
+    "stays batched. Not the default: a rare tick rounds otherwise (a box's bottom_last, "
+    "measured), so the same seed trains another file",
     "rollout_len": "env steps per line per update",
     "num_minibatches": "minibatches per epoch",
     "update_epochs": "PPO epochs per update",
@@ -167,6 +172,9 @@ class PPOConfig:
         dt: simulation tick of the training lines (not an evaluation option).
         seed: PRNG seed.
         num_envs: parallel environments N.
+        env_one_at_a_time: the rollout's env steps each line in the one-line program
+            (``train.rollout.step_lines``), not vmapped: faster, and the same bits on
+            most steps but not all (a late option, off and left out of `to_dict`).
         rollout_len: time steps T per environment per update (batch = N * T).
         num_minibatches, update_epochs: SGD structure of one update.
         lr, lr_end_frac, adam_eps: Adam with a linear decay from lr to
@@ -231,6 +239,7 @@ class PPOConfig:
     # Run.
     seed: int = 0
     num_envs: int = 256
+    env_one_at_a_time: bool = False
     rollout_len: int = 64
     num_minibatches: int = 8
     update_epochs: int = 4

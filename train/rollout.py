@@ -9,6 +9,17 @@ stores (the actor reads only the observation part). Resets are expensive, so
 finished lines are reset inside a `lax.cond` that only runs when some line is done,
 each time with a fresh key.
 
+The policy's forward pass is batched over the lines. The env's step vmaps them, or
+with ``config.env_one_at_a_time`` runs each line in the one-line program
+(``packline.episode.over_lines(..., one_at_a_time=True)``, a `lax.map`): its tick
+loop is one kernel that skips each tick's idle stages (``packline.xla_options``,
+``packline.gates``), where vmapped lines run every stage of every line kernel by
+kernel. The two give the same bits on nearly every step, not all: on the default
+lines with random actions, one box's ``bottom_last`` of one line in 256 differed
+after 486 steps (a skipped stage not exactly idle), so the option is off by default
+(the shipped policies are the vmapped layout's). The resets stay vmapped (see
+`reset_done_lines`).
+
 With the lines split over several devices (`shards`), the rollout runs as one
 program per device (`jax.shard_map` over the mesh axis `LINE_AXIS`): each device
 steps its own block of lines, with no collective inside the loop. The random
@@ -25,7 +36,7 @@ from flax import struct
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from packline import scenarios
+from packline import episode, scenarios
 from packline.batching import select_lines
 from train import networks
 from train.normalize import RunningNorm, normalize
@@ -153,18 +164,29 @@ class Batch:
     returns: jnp.ndarray
 
 
+def observe_line(env_state, *, env, env_params, config) -> jnp.ndarray:
+    """Trainer input of one line: observation [+ privileged critic features].
+
+    Returns:
+        float32 [D] (D = obs_dim, plus critic_extra_dim with `config.privileged_critic`).
+    """
+    obs = env.observe(env_state, env_params)
+    if not config.privileged_critic:
+        return obs.astype(jnp.float32)
+    extra = env.critic_extra(env_state, env_params)
+    return jnp.concatenate([obs, extra], axis=-1).astype(jnp.float32)
+
+
 def observe_lines(env_state, *, env, env_params, config) -> jnp.ndarray:
-    """Trainer input of N lines: observation [+ privileged critic features].
+    """Trainer input of N lines (`observe_line` vmapped).
 
     Returns:
         float32 [N, D] (D = obs_dim, plus critic_extra_dim with
         `config.privileged_critic`).
     """
-    obs = jax.vmap(env.observe, in_axes=(0, None))(env_state, env_params)
-    if not config.privileged_critic:
-        return obs.astype(jnp.float32)
-    extra = jax.vmap(env.critic_extra, in_axes=(0, None))(env_state, env_params)
-    return jnp.concatenate([obs, extra], axis=-1).astype(jnp.float32)
+    return jax.vmap(lambda s: observe_line(s, env=env, env_params=env_params, config=config))(
+        env_state
+    )
 
 
 def reset_lines(key: jax.Array, num_envs: int, *, env, env_params, config, local=None):
@@ -198,7 +220,11 @@ def reset_done_lines(
     The (expensive) reset runs only when some line is done (`lax.cond`; in a
     device's program, some line of its block); the reset states are selected only
     where `done` [N] is True. `shards`: devices the lines are split over (the keys
-    are split for done.shape[0] x shards lines).
+    are split for done.shape[0] x shards lines). The lines reset vmapped in either
+    layout of the step: a line reset alone in the one-line program rounds its
+    scenario's inflow features otherwise (a few ulps, measured on a two-line
+    rollout), and the trainer's bits (so the shipped policies') are the vmapped
+    reset's.
 
     Returns:
         (env_state, raw obs float32 [N, D]) after the reset.
@@ -292,14 +318,33 @@ def terminal_values(next_obs: jnp.ndarray, done: jnp.ndarray, *, params, norm, n
     return jax.lax.cond(jnp.any(done), values, zeros, next_obs)
 
 
-def recording_window_over(env_state, info, env_params) -> jnp.ndarray:
-    """bool [N]: a line replaying a recording's window has reached the window's end.
+def step_lines(env_state, env_action, *, env, env_params, config, one_at_a_time=None):
+    """The env's step of N lines with the trainer's input: what `env_step` runs.
 
-    A recording shorter than an episode ends the episode there, by truncation
-    (``packline.scenarios.window_steps``; only with ``config.trace_fraction``).
+    Args:
+        env_state: N lines; env_action: float32 [N] actions in [-1, 1].
+        one_at_a_time: each line in the one-line program (`episode.over_lines`, a
+            `lax.map`: single-kernel tick loops with the idle stages skipped); False:
+            vmapped; None: ``config.env_one_at_a_time`` (see the module docstring).
+
+    Returns:
+        (env_state, trainer input float32 [N, D] after the step (before any reset),
+        reward [N], terminated bool [N], truncated bool [N] (a recording's window
+        end included), info dict of [N, ...]).
     """
-    steps = jax.vmap(scenarios.window_steps, in_axes=(0, None))(env_state.inflow, env_params)
-    return info["episode_step"] >= steps
+
+    def one(state, action):
+        state, obs, reward, terminated, truncated, info = env.step(state, action, env_params)
+        if getattr(config, "trace_fraction", 0.0) > 0:
+            over = info["episode_step"] >= scenarios.window_steps(state.inflow, env_params)
+            truncated = truncated | over
+        if config.privileged_critic:
+            obs = observe_line(state, env=env, env_params=env_params, config=config)
+        return state, obs.astype(jnp.float32), reward, terminated, truncated, info
+
+    if one_at_a_time is None:
+        one_at_a_time = getattr(config, "env_one_at_a_time", False)
+    return episode.over_lines(one, one_at_a_time)(env_state, env_action)
 
 
 def env_step(
@@ -340,14 +385,13 @@ def env_step(
     noise = jax.random.normal(k_act, (local * shards,) + mean.shape[1:], mean.dtype)
     action, log_prob = networks.action_from_noise(block_rows(noise, local), mean, log_std)
     env_action = jnp.clip(action[..., 0] + prior_action(carry.obs, env, env_params, config), -1, 1)
-    env_state, next_obs, reward, terminated, truncated, info = jax.vmap(
-        env.step, in_axes=(0, 0, None)
-    )(carry.env_state, env_action, env_params)
-    next_obs = next_obs.astype(jnp.float32)
-    if getattr(config, "trace_fraction", 0.0) > 0:
-        truncated = truncated | recording_window_over(env_state, info, env_params)
-    if config.privileged_critic:
-        next_obs = observe_lines(env_state, env=env, env_params=env_params, config=config)
+    env_state, next_obs, reward, terminated, truncated, info = step_lines(
+        carry.env_state,
+        env_action,
+        env=env,
+        env_params=env_params,
+        config=config,
+    )
     done = jnp.logical_or(terminated, truncated)
     next_value = terminal_values(
         next_obs, done, params=params, norm=norm, network=network, config=config

@@ -383,13 +383,21 @@ def replicate_on_pmap_axis():
             delattr(jax, name)
 
 
-def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True, after_epoch=None):
+def run_brax(
+    line: PacklineEnv,
+    config: PPOConfig,
+    progress: bool = True,
+    after_epoch=None,
+    one_at_a_time: bool = False,
+):
     """``ppo.train`` on ``line`` (wrapped by ``wrap_for_training``) with ``config``'s knobs.
 
     ``config``'s environment options are not read here: ``line`` carries its params.
     ``after_epoch(row)``, if given, is called after each of brax's epochs with its
     report (``env_steps``, cumulative ``walltime_s``, ``sps``), outside brax's timing:
     ``eval.bench`` times its own updates there, interleaved with brax's.
+    ``one_at_a_time``: the lines step one after another (``MapWrapper``, the layout of
+    ``train.ppo``'s rollout) in place of brax's ``VmapWrapper``, as a user runs it.
 
     Returns:
         See :func:`train_brax`.
@@ -400,7 +408,7 @@ def run_brax(line: PacklineEnv, config: PPOConfig, progress: bool = True, after_
         prog = _Progress(kwargs["num_timesteps"], progress, clock, after_epoch)
         try:
             make_policy, params, _ = ppo.train(
-                wrap_for_training(line),
+                wrap_for_training(line, one_at_a_time=one_at_a_time),
                 eval_env=IdleEvalEnv(line),
                 network_factory=network_factory(config),
                 progress_fn=prog,
@@ -427,6 +435,7 @@ def train_brax(
     seed: int = 0,
     progress: bool = True,
     after_epoch=None,
+    one_at_a_time: bool = False,
     **overrides,
 ):
     """Trains brax's PPO on the line with ``PPOConfig``'s defaults (and ``overrides``).
@@ -437,6 +446,7 @@ def train_brax(
         seed: PRNG seed of brax's training.
         progress: tqdm bar on stderr.
         after_epoch: called after each epoch (see :func:`run_brax`).
+        one_at_a_time: the lines one after another (see :func:`run_brax`).
         **overrides: ``PPOConfig`` fields (e.g. ``num_envs=8, episode_s=60``).
 
     Returns:
@@ -448,7 +458,7 @@ def train_brax(
     """
     config = make_config(total_steps, seed, **overrides)
     line = PacklineEnv(env.make_params(**config.env_kwargs), privileged=config.privileged_critic)
-    return run_brax(line, config, progress, after_epoch)
+    return run_brax(line, config, progress, after_epoch, one_at_a_time)
 
 
 def env_steps_per_s(total_steps: int = BENCH_UPDATES * PPOConfig().batch_size, seed: int = 0):

@@ -90,7 +90,7 @@ _CONFIG_FIELDS = frozenset(
     "privileged_critic actor_state ff_prior reward_scale normalize_rewards "
     "clip_per_network normalize_obs obs_clip normalize_advantages log_every "
     "checkpoint_every keep_checkpoints stop_max_s both_stop_prob surge_lo surge_hi "
-    "startup_prob train_traces trace_fraction mu_accel prior_frames".split()
+    "startup_prob train_traces trace_fraction mu_accel prior_frames env_one_at_a_time".split()
 )
 # The delays of a config without them are its machine file's (PPOConfig.MACHINE_DELAY).
 _CONFIG_DEFAULTS = {

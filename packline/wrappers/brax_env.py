@@ -16,7 +16,9 @@ terminates), ``steps``, ``episode_done`` and ``episode_metrics``; plus
 draws a NEW scenario from each finished line's ``reset_key`` (brax's own
 ``AutoResetWrapper`` would replay a cached first state, the same scenario every
 episode), inside a ``lax.cond`` that runs the (expensive, warm-up included) reset
-only when some line is done.
+only when some line is done. With ``one_at_a_time`` its lines run one after another
+(:class:`MapWrapper`, ``packline.episode.over_lines(..., True)``), the layout of
+``train.ppo``'s rollout, in place of brax's ``VmapWrapper``.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ import jax.numpy as jnp
 from brax.envs import base as brax_base
 from brax.envs.wrappers.training import VmapWrapper
 
-from packline import env
+from packline import env, episode
 from packline.batching import select_lines
 from packline.config import EnvParams
 
-__all__ = ["PacklineEnv", "FreshResetWrapper", "wrap_for_training"]
+__all__ = ["PacklineEnv", "FreshResetWrapper", "MapWrapper", "wrap_for_training"]
 
 # fold_in data of the key carried for the next episode (not 0-3: split uses those).
 RESET_STREAM = 0x5EED0B7A
@@ -173,6 +175,24 @@ class PacklineEnv(brax_base.Env):
         )
 
 
+class MapWrapper(brax_base.Wrapper):
+    """N lines one after another (``lax.map``), each in the one-line program.
+
+    brax's ``VmapWrapper`` with ``packline.episode.over_lines(..., one_at_a_time=True)``
+    in place of ``jax.vmap``: a line's tick loop is then one kernel that skips its idle
+    stages (``packline.gates``), as ``train.ppo``'s rollout steps its lines. The same
+    bits as vmapped lines.
+    """
+
+    def reset(self, rng: jax.Array) -> brax_base.State:
+        """Fresh lines for keys [N, 2]."""
+        return episode.over_lines(self.env.reset, one_at_a_time=True)(rng)
+
+    def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        """One step of every line (action float32 [N, 1])."""
+        return episode.over_lines(self.env.step, one_at_a_time=True)(state, action)
+
+
 class FreshResetWrapper(brax_base.Wrapper):
     """N vmapped lines; a finished line starts a new scenario from its ``reset_key``.
 
@@ -180,11 +200,12 @@ class FreshResetWrapper(brax_base.Wrapper):
     ended, the done step's reward, ``done``, metrics and ``info`` (``truncation``,
     ``steps``, ``episode_metrics`` of the ended episode) with the fresh line's state,
     observation and next ``reset_key``: brax's auto-reset convention, but with a
-    new scenario each episode instead of a replayed first state.
+    new scenario each episode instead of a replayed first state. With
+    ``one_at_a_time``, the lines run one after another (:class:`MapWrapper`).
     """
 
-    def __init__(self, line_env: PacklineEnv):
-        super().__init__(VmapWrapper(line_env))
+    def __init__(self, line_env: PacklineEnv, one_at_a_time: bool = False):
+        super().__init__((MapWrapper if one_at_a_time else VmapWrapper)(line_env))
 
     def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
         """One step of every line (action float32 [N, 1]), then the fresh resets."""
@@ -205,11 +226,13 @@ def wrap_for_training(
     episode_length: int | None = None,
     action_repeat: int = 1,
     randomization_fn=None,
+    one_at_a_time: bool = False,
 ) -> FreshResetWrapper:
     """The batched, fresh-resetting env for ``ppo.train(..., wrap_env=False)``.
 
     Also usable as brax's ``wrap_env_fn`` (same keywords). The episode length is the
-    line's own (``params.episode_s``).
+    line's own (``params.episode_s``). ``one_at_a_time``: the lines one after another
+    (:class:`MapWrapper`), not vmapped.
 
     Raises:
         ValueError: an ``episode_length`` other than the line's, ``action_repeat`` != 1
@@ -226,4 +249,4 @@ def wrap_for_training(
         )
     if randomization_fn is not None:
         raise ValueError("randomization_fn is not supported: the scenarios are drawn at reset")
-    return FreshResetWrapper(line_env)
+    return FreshResetWrapper(line_env, one_at_a_time)

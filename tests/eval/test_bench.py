@@ -24,8 +24,8 @@ def test_trainer_benchmark_times_whole_updates():
         hidden_sizes=(8,),
         total_env_steps=3 * 4,
     )
-    r = bench.trainer_benchmark(2, cfg)
-    assert r["update_s"] > 0 and r["env_s"] > 0
+    r = bench.trainer_benchmark(2, cfg, bare=False)  # the bare roll: one compile more
+    assert r["update_s"] > 0 and r["env_s"] > 0 and r["bare_env_s"] is None
     assert r["beyond_env_s"] == pytest.approx(r["update_s"] - r["env_s"])
     assert r["env_steps_per_s"] == pytest.approx(cfg.batch_size / r["update_s"])
     assert r["training_s"] == pytest.approx(cfg.num_updates * r["update_s"])
@@ -100,13 +100,27 @@ def test_paired_timings_judge_the_trainer_ratio():
             "env_median_s": 0.6,
             "ours_env_steps_per_s": 10_000.0,
             "brax_env_steps_per_s": 8_000.0,
+            "bare_env_median_s": 0.5,  # the same lines one at a time, no trainer input
         },
+        "trainer_paired_one_at_a_time": {"ours_s": 1.0, "brax_s": 1.1},  # brax's lines mapped
+        "compile_s": {"trainer": 30.0},
     }
     rt = bench.ratios(r)
     assert rt["train_env_steps_per_s_ours_over_brax"] == pytest.approx(1.25)
     assert rt["brax_update_s"] == pytest.approx(1.25)
     assert rt["brax_beyond_env_s"] == pytest.approx(0.65)
     assert rt["beyond_env_ours_over_brax"] == pytest.approx(0.4 / 0.65)
+    assert rt["train_ours_over_brax_one_at_a_time"] == pytest.approx(1.1)
+    assert rt["rollout_env_over_bare_env"] == pytest.approx(1.2)
+    r["ratios"] = rt
+    r["sim_seconds_per_wall_second"] = {"1024": 1.0}
+    met = {t["name"]: (t["value"], t["met"]) for t in bench.targets(r)}
+    assert met["train_ours_over_brax"] == (pytest.approx(1.25), False)  # 1.5 wanted
+    assert met["train_ours_over_brax_each"] == (pytest.approx(1.1), True)
+    assert met["rollout_env_over_bare_env"] == (pytest.approx(1.2), True)
+    minutes = (PPOConfig().num_updates * 1.0 + 30.0) / 60.0  # 610 updates of 1 s
+    assert met["default_training_min"] == (pytest.approx(minutes), False)
+    assert met["tick_limit_fraction_1024"] == (None, None)  # not run one at a time
 
 
 def test_paired_timing_refuses_too_few_updates(capsys):
