@@ -3,21 +3,11 @@
 import json
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
-from eval import controller_specs as ec
-from eval.replay import make_runner, replay_setup
-from eval.replay import trace_params as eval_trace_params
-from packline import env
-from packline import scenarios as sc
-from packline import trace_scenario as ts
-from packline.config import EnvConfig, matched_speed
 from packline.traces import load_validation_traces
-from tests.packline.helpers import run, summary
-
-CAPACITY = 2048
+from tests.packline.calibration import RATES, SEEDS, calibration_runs
 
 
 @pytest.fixture(scope="module")
@@ -25,9 +15,12 @@ def traces():
     return load_validation_traces()
 
 
-def _trace_params(trace, **over):
-    scen, cfg = ts.trace_scenario(trace.times_s, trace.lanes, EnvConfig(), trace.name, CAPACITY)
-    return env.make_params(cfg, scen, **over)
+@pytest.fixture(scope="module")
+def reference_runs():
+    """Every line of the four checks on the reference, one compiled program
+    (:func:`tests.packline.calibration.calibration_runs`): per check a list of
+    per-line summaries (numpy scalars); the traces as ``eval.run`` replays them."""
+    return calibration_runs("reference")[1]
 
 
 GOLDEN_FILE = Path(__file__).parent.parent / "data" / "pre_counter_metrics.json"
@@ -40,8 +33,8 @@ def _bits(value):
 
 
 @pytest.fixture(scope="module")
-def validation_runs(traces):
-    """Baseline (no planned delay) and constant speed as ``eval.run`` replays them.
+def validation_runs(reference_runs):
+    """Baseline (no planned delay) and constant nominal speed as ``eval.run`` replays them.
 
     Warm-up seed 0, the run machine.md states the calibration for. Per controller
     a list of per-trace summaries as arrays. The baseline's performance is
@@ -49,16 +42,7 @@ def validation_runs(traces):
     other draw of ``helpers.run`` it is under 99.8 % on 3 of 7 traces, at warm-ups
     61-65 s on 5, 4, 2 and 4 (README, Known gaps).
     """
-    out = {}
-    for name, delta in (("baseline", 0.0), ("constant", 8.0)):
-        cfg, over, cap = replay_setup(traces, {"delta_s": delta}, 0.05, 60.0)
-        runner = make_runner(ec.parse(name).make, 1)
-        out[name] = []
-        for t in traces:
-            p = eval_trace_params(t, cfg, cap, **over)
-            metrics, _ = runner(p, ts.replay_steps(t.times_s, p.cfg), jax.random.PRNGKey(0))
-            out[name].append(metrics)
-    return out
+    return {name: reference_runs[name] for name in ("baseline", "constant")}
 
 
 def _python(runs):
@@ -81,7 +65,7 @@ def test_same_bits_as_before_the_counter(name, traces, validation_runs):
     baseline and constant speed are the bits the simulator of the commit named in
     ``tests/data/pre_counter_metrics.json`` (before the counter) wrote."""
     for trace, metrics in zip(traces, validation_runs[name]):
-        got = {k: _bits(v) for k, v in metrics.items()}
+        got = {k: _bits(v) for k, v in metrics.items() if k != "trace_products"}
         assert got == GOLDEN["runs"][f"{name}/{trace.name}"], trace.name
 
 
@@ -109,36 +93,31 @@ def test_baseline_keeps_boxes_full_but_loses_products_and_brakes_hard(baseline_r
     assert inval > 0 and replanned >= 0.9 * inval
 
 
-def test_counter_feed_forward_packs_998_with_full_boxes(traces):
+def test_counter_feed_forward_packs_998_with_full_boxes(traces, reference_runs):
     """With the counter, the feed-forward of the counted inflow at the default delays:
     >= 99.8 % and no partly filled box on most validation traces (machine.md)."""
-    cfg, over, cap = replay_setup(traces, {"delta_s": 8.0}, 0.05, 60.0)
-    runner = make_runner(ec.parse("counterff").make, 1)  # the number of steps is dynamic
     met = []
-    for t in traces:
-        p = eval_trace_params(t, cfg, cap, **over)
-        m, _ = runner(p, ts.replay_steps(t.times_s, p.cfg), jax.random.PRNGKey(1))
+    for t, m in zip(traces, reference_runs["counterff"]):
         assert int(m["products_detected"]) == len(t)
         met.append(float(m["performance_pct"]) >= 99.8 and int(m["lost_partial_boxes"]) == 0)
     assert sum(met) >= 5, met
 
 
-@pytest.mark.parametrize("rate", [120.0, 127.5, 135.0])
-def test_steady_inflow_at_0998_matched(rate):
-    """Steady inflow (3 % jitter), constant 0.998 x matched speed, 600 s.
+def test_steady_inflow_at_0998_matched(reference_runs):
+    """Steady inflow (3 % jitter), constant 0.998 x matched speed, 600 s, at 120, 127.5
+    and 135 per lane.
 
     The box slots fall 0.2 % short of the products, so the loss sits at the 99.8 %
     line: over three seeds the mean performance must reach it, no seed may fall
     under 99.75 % (about one product beyond the deficit), and no box may leave
     unfilled.
     """
-    cfg = EnvConfig()
-    p = env.make_params(cfg, sc.steady_scenario(rate, 0.03, cfg))
-    v = 0.998 * float(matched_speed(2 * rate / 60.0, p))
-    runs = [summary(run(p, jax.random.PRNGKey(s), "constant", 600, v)) for s in range(3)]
-    for m in runs:
-        assert m["lost_partial_boxes"] == 0 and m["lost_empty_boxes"] == 0
-        assert m["products_detected"] == pytest.approx(2 * rate * 10, rel=0.01)
-    perf = [m["performance_pct"] for m in runs]
-    assert np.mean(perf) >= 99.8, perf
-    assert min(perf) >= 99.75, perf
+    runs = [{k: float(v) for k, v in m.items()} for m in reference_runs["steady"]]
+    for i, rate in enumerate(RATES):
+        chunk = runs[i * len(SEEDS) : (i + 1) * len(SEEDS)]
+        for m in chunk:
+            assert m["lost_partial_boxes"] == 0 and m["lost_empty_boxes"] == 0
+            assert m["products_detected"] == pytest.approx(2 * rate * 10, rel=0.01)
+        perf = [m["performance_pct"] for m in chunk]
+        assert np.mean(perf) >= 99.8, (rate, perf)
+        assert min(perf) >= 99.75, (rate, perf)

@@ -21,25 +21,10 @@ must go.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval import replay
-from packline import controllers as pc
-from packline import env, episode
-from packline import metrics as mt
-from packline import scenarios as sc
-from packline import trace_scenario as ts
-from packline.machine import load_machine
-from packline.traces import Trace
-
-RATES = (120.0, 127.5, 135.0)
-SEEDS = (0, 1, 2)
-STEADY_S = 600.0
-WARMUP_S = 60.0
-CONSTANT, BASELINE, COUNTERFF = 0, 1, 2
+from tests.packline.calibration import RATES, SEEDS, calibration_runs
 
 GAPS = {  # measured 2026-12-23 with this module's runs (docs/machines.md)
     ("tray", "steady"): (
@@ -64,88 +49,6 @@ GAPS = {  # measured 2026-12-23 with this module's runs (docs/machines.md)
         "the baseline collapses: 70-81 % packed, 72-88 partly filled, 291-384 invalidated"
     ),
 }
-
-
-def _act(params, inputs):
-    """The line's controller: ``inputs = (index, speed)`` selects constant / baseline /
-    counterff (one program for all three)."""
-    index, speed = inputs
-    base, counter = pc.baseline(), pc.counter_feed_forward()
-
-    def act(state, p):
-        branches = (
-            lambda s: env.action_of_speed(speed, p),
-            lambda s: base(s, p),
-            lambda s: counter(s, p),
-        )
-        return jax.lax.switch(index, branches, state)
-
-    return act
-
-
-def _line(params, n_steps, key, inputs):
-    final = episode.final_state(env, params, _act(params, inputs), n_steps, key)
-    return mt.summary(final.counters)
-
-
-_RUN = jax.jit(episode.over_lines(_line, True))
-
-
-def _lines(name: str):
-    """Every line of the four checks: (label, trace or steady rate, controller index,
-    speed, delta, seed)."""
-    m = load_machine(name)
-    lines = []
-    for rate in RATES:
-        v = 0.998 * m.n_lanes * rate / 60.0 / (m.n_layers * m.slots_per_layer) * m.pitch
-        lines += [("steady", rate, CONSTANT, v, m.delta_s, seed) for seed in SEEDS]
-    for t in replay.load_traces(None, "validation", name):
-        lines.append(("counterff", t, COUNTERFF, 0.0, m.delta_s, 1))
-        lines.append(("constant", t, CONSTANT, m.matched_speed, m.delta_s, 0))
-        lines.append(("baseline", t, BASELINE, 0.0, 0.0, 0))
-    return m, lines
-
-
-def _params(lines, name):
-    """Per line its params and steps, every line at one static config (the replay's, whose
-    trace capacity fits the busiest trace; a steady line's scenario is the generator's)."""
-    traces = [t for _, t, *_ in lines if isinstance(t, Trace)]
-    cfg, over, cap = replay.replay_setup(traces, {"machine": name}, 0.05, WARMUP_S)
-    cfg = ts.trace_scenario(traces[0].times_s, traces[0].lanes, cfg, "capacity", cap)[1]
-    params, steps = [], []
-    for _, t, _, _, delta, _ in lines:
-        if isinstance(t, Trace):
-            params.append(replay.trace_params(t, cfg, cap, **over, delta_s=delta))
-            steps.append(ts.replay_steps(t.times_s, cfg))
-        else:
-            scen = sc.steady_scenario(t, 0.03, cfg)
-            params.append(env.make_params(cfg, scen, **over, delta_s=delta))
-            steps.append(round(STEADY_S / cfg.control_s))
-    return params, jnp.array(steps, jnp.int32)
-
-
-def _key(label: str, seed: int) -> jax.Array:
-    """The reset key: a steady line's as ``tests.packline.helpers.run`` draws it (the
-    reference's check, ``test_calibration``), a trace's as ``eval.run`` does."""
-    key = jax.random.PRNGKey(seed)
-    return jax.random.split(key)[0] if label == "steady" else key
-
-
-def calibration_runs(name: str):
-    """Per check, the machine's per-line summaries (python scalars), in one call."""
-    m, lines = _lines(name)
-    params, steps = _params(lines, name)
-    keys = jnp.stack([_key(label, seed) for label, *_, seed in lines])
-    index = jnp.array([i for _, _, i, *_ in lines], jnp.int32)
-    speed = jnp.array([v for _, _, _, v, _, _ in lines], jnp.float32)
-    out = jax.device_get(_RUN(replay.stack(params), steps, keys, (index, speed)))
-    runs: dict[str, list[dict]] = {}
-    for i, (label, t, *_) in enumerate(lines):
-        row = {k: replay.to_python(v[i]) for k, v in out.items()}
-        if isinstance(t, Trace):
-            row["trace_products"] = len(t)
-        runs.setdefault(label, []).append(row)
-    return m, runs
 
 
 @pytest.fixture(scope="module", params=["tray", "wide", "tall"])
