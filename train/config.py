@@ -107,8 +107,8 @@ _HELP = {
     "num_envs": "parallel lines",
     "env_one_at_a_time": "the rollout steps each line in the one-line program (a lax.map: "
     "single-kernel ticks with idle stages skipped; faster) where it vmaps them; the policy "
-    "stays batched. Not the default: a rare tick rounds otherwise (a box's bottom_last, "
-    "measured), so the same seed trains another file",
+    "stays batched. Not the default: a rare tick rounds otherwise (measured: one line in "
+    "256 booked otherwise at step 486), so the same seed trains another file",
     "rollout_len": "env steps per line per update",
     "num_minibatches": "minibatches per epoch",
     "update_epochs": "PPO epochs per update",

@@ -15,10 +15,11 @@ with ``config.env_one_at_a_time`` runs each line in the one-line program
 loop is one kernel that skips each tick's idle stages (``packline.xla_options``,
 ``packline.gates``), where vmapped lines run every stage of every line kernel by
 kernel. The two give the same bits on nearly every step, not all: on the default
-lines with random actions, one box's ``bottom_last`` of one line in 256 differed
-after 486 steps (a skipped stage not exactly idle), so the option is off by default
-(the shipped policies are the vmapped layout's). The resets stay vmapped (see
-`reset_done_lines`).
+lines with random actions, one line in 256 booked two products to other robots at
+step 486 (likely a float rounding of a plan attempt's box-window test that differs
+between the single-kernel loop and vectorized kernels; docs/peers_and_speed.md), so
+the option is off by default (the shipped policies are the vmapped layout's). The
+resets stay vmapped (see `reset_done_lines`).
 
 With the lines split over several devices (`shards`), the rollout runs as one
 program per device (`jax.shard_map` over the mesh axis `LINE_AXIS`): each device
