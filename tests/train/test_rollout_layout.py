@@ -24,9 +24,9 @@ def _same_bits(a, b) -> None:
 def test_a_rollout_one_line_at_a_time_gives_the_vmapped_transitions():
     """The trainer's rollout (policy batched, resets included) in either layout, on the
     toy env: the same transitions, episode ends and final state, bit for bit, but for
-    the toy's reward (and the returns summing it) to its last bit: XLA contracts
-    ``-err**2 - 0.01 * |da|`` into other fused multiply-adds in a line's own program
-    than in vmapped lines (1 ulp, seen on 5 of 21 rewards)."""
+    the toy's reward (and the returns summing it) to its last bit: a line's own program
+    rounds ``-err**2 - 0.01 * |da|`` otherwise than vmapped lines on some steps (1 ulp,
+    seen on 5 of 21 rewards; likely fused multiply-adds placed otherwise)."""
     config = PPOConfig(
         episode_s=3.0,
         history=4,
