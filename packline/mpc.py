@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from packline import delays, env
 from packline import infeed as ifd
-from packline.config import EnvParams, ScenarioParams, matched_speed
+from packline.config import EnvConfig, EnvParams, ScenarioParams, default_scenario, matched_speed
 from packline.env import EnvState
 from packline.scenarios import BIG_TICK, InflowState
 from packline.timing import ticks
@@ -67,40 +67,24 @@ def counted_rate(state: EnvState, params: EnvParams) -> jnp.ndarray:
     return jnp.sum(state.counts[-w:], axis=0).astype(jnp.float32) / (w * params.cfg.control_s)
 
 
-def steady_scenario(n_lanes: int) -> ScenarioParams:
-    """A generated, steady, jitter-free scenario with no trace and no events (traced-free)."""
-    f, n = jnp.float32, n_lanes
-    zero = f(0.0)
-    return ScenarioParams(
-        use_trace=jnp.bool_(False),
-        trace_ticks=jnp.full((n, 1), BIG_TICK, jnp.int32),
-        trace_len=jnp.zeros((n,), jnp.int32),
-        warm_rate=jnp.zeros((n,), f),
+def steady_scenario(cfg: EnvConfig) -> ScenarioParams:
+    """A generated, steady, jitter-free scenario with no trace and no events (traced-free):
+    :func:`packline.config.default_scenario` with a one-tick trace and every randomised
+    range at zero."""
+    f, zero = jnp.float32, jnp.float32(0.0)
+    events = ("drift_amp", "osc_amp", "step_amp", "dip_depth", "gap_min_s", "gap_max_s")
+    events += ("stop_max_s", "event_prob", "stop_prob")
+    base = default_scenario(dataclasses.replace(cfg, trace_capacity=1))
+    return base.replace(
+        warm_rate=jnp.zeros((cfg.n_lanes,), f),
         rate_lo=zero,
         rate_hi=zero,
         cv_lo=zero,  # the steady gap's jitter: none
         cv_hi=zero,
-        drift_amp=zero,
-        osc_amp=zero,
-        step_amp=zero,
-        dip_depth=zero,
-        gap_min_s=zero,
-        gap_max_s=zero,
-        stop_max_s=zero,
-        event_prob=zero,
-        stop_prob=zero,
         steady=jnp.bool_(True),
-        both_stop_prob=zero,
-        surge_lo=zero,
-        surge_hi=zero,
-        startup_prob=zero,
         ramp_lo_s=f(1.0),
         ramp_hi_s=f(1.0),
-        rec_ticks=jnp.zeros((0, n, 1), jnp.int32),
-        rec_first=jnp.zeros((0, n, 1), jnp.int32),
-        rec_len=jnp.zeros((0, n), jnp.int32),
-        rec_span_s=jnp.zeros((0,), jnp.int32),
-        rec_fraction=zero,
+        **{name: zero for name in events},
     )
 
 
@@ -147,7 +131,7 @@ def model(state: EnvState, params: EnvParams) -> tuple[EnvState, EnvParams]:
         ``params`` with :func:`steady_scenario` in place of the replayed scenario.
     """
     rate = counted_rate(state, params)
-    mparams = params.replace(scenario=steady_scenario(params.cfg.n_lanes))
+    mparams = params.replace(scenario=steady_scenario(params.cfg))
     return state.replace(inflow=steady_inflow(state, rate, params)), mparams
 
 
