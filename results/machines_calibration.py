@@ -2,10 +2,10 @@
 
     python results/machines_calibration.py [--machine NAME ...] [--out results/machines_calibration.json]
 
-Per machine, with its own numbers: (1) steady inflow (3 % jitter) at 120, 127.5 and
-135 per lane with a constant 0.998 x matched speed, 600 s, seeds 0-2; (2) counterff
-at the machine's delays on its validation-kind set; (3) the constant nominal speed and
-(4) the baseline (no planned delay) on the same set. Prints a table and writes JSON.
+Per machine, with its own numbers, from the program the calibration tests run
+(``tests/packline/calibration.py``, which lists the lines): (1) steady inflow at 0.998 x
+matched speed; (2) counterff on its validation-kind set; (3) the constant nominal speed
+and (4) the baseline on the same set. Prints a line per machine and writes JSON.
 """
 
 from __future__ import annotations
@@ -15,45 +15,28 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from eval import controller_specs as ec
-from eval import replay
-from packline import env
-from packline import scenarios as sc
-from packline.config import machine_config, matched_speed
-from packline.machine import load_machine
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.packline.helpers import run, summary  # noqa: E402
-
-
-def steady(machine: str, rate: float, seeds=(0, 1, 2)) -> list[dict]:
-    cfg = machine_config(machine)
-    p = env.make_params(cfg, sc.steady_scenario(rate, 0.03, cfg), machine=machine)
-    v = 0.998 * float(matched_speed(cfg.n_lanes * rate / 60.0, p))
-    return [summary(run(p, jax.random.PRNGKey(s), "constant", 600, v)) for s in seeds]
-
-
-def suite(machine: str, controller: str) -> list[dict]:
-    traces = replay.load_traces(None, "validation", machine)
-    opts = replay.ReplayOptions(batch=True, machine=machine)
-    return replay.evaluate(ec.parse(controller, machine), traces, opts).rows
+from eval import replay  # noqa: E402
+from tests.packline.calibration import RATES, SEEDS, calibration_runs  # noqa: E402
 
 
 def checks(machine: str) -> dict:
+    """The four checks on ``machine`` from the tests' one compiled program."""
+    m, runs = calibration_runs(machine)
+    py = {c: [{k: replay.to_python(v) for k, v in r.items()} for r in rs] for c, rs in runs.items()}
     out: dict = {"machine": machine, "steady": {}}
     ok_steady = True
-    for rate in (120.0, 127.5, 135.0):
-        runs = steady(machine, rate)
-        perf = [r["performance_pct"] for r in runs]
-        partial = sum(r["lost_partial_boxes"] + r["lost_empty_boxes"] for r in runs)
+    for i, rate in enumerate(RATES):
+        chunk = py["steady"][i * len(SEEDS) : (i + 1) * len(SEEDS)]
+        perf = [r["performance_pct"] for r in chunk]
+        partial = sum(r["lost_partial_boxes"] + r["lost_empty_boxes"] for r in chunk)
         good = np.mean(perf) >= 99.8 and min(perf) >= 99.75 and partial == 0
         ok_steady &= bool(good)
         out["steady"][str(rate)] = dict(performance_pct=perf, unfilled=partial, ok=bool(good))
     out["check1_steady"] = ok_steady
-    rows = {c: suite(machine, c) for c in ("counterff", "constant", "baseline")}
+    rows = {c: py[c] for c in ("counterff", "constant", "baseline")}
     cff = rows["counterff"]
     met = [r["performance_pct"] >= 99.8 and r["lost_partial_boxes"] == 0 for r in cff]
     out["check2_counterff"] = dict(met=int(sum(met)), ok=sum(met) >= 5)
@@ -63,14 +46,12 @@ def checks(machine: str) -> dict:
     bp = [r["lost_partial_boxes"] for r in b]
     perf = [r["performance_pct"] for r in b]
     acc = [r["max_abs_accel"] for r in b]
-    a_max = load_machine(machine).a_max
-    ok4 = max(bp) <= 3 and sum(x < 99.8 for x in perf) >= 5 and sum(a > a_max for a in acc) >= 5
+    ok4 = max(bp) <= 3 and sum(x < 99.8 for x in perf) >= 5 and sum(a > m.a_max for a in acc) >= 5
     out["check4_baseline"] = dict(partial=bp, performance_pct=perf, max_abs_accel=acc, ok=ok4)
     out["tables"] = {
         c: dict(
             lost=int(sum(r["products_lost"] for r in rs)),
             partial=int(sum(r["lost_partial_boxes"] for r in rs)),
-            all_met=int(sum(r["constraints_met"] for r in rs)),
         )
         for c, rs in rows.items()
     }

@@ -26,7 +26,6 @@ import numpy as np
 from eval import replay
 from packline import controllers as pc
 from packline import env, episode
-from packline import metrics as mt
 from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import matched_speed
@@ -59,8 +58,7 @@ def _act(params, inputs):
 
 
 def _line(params, n_steps, key, inputs):
-    final = episode.final_state(env, params, _act(params, inputs), n_steps, key)
-    return mt.summary(final.counters)
+    return replay.final_summary(params, _act(params, inputs), n_steps, key)
 
 
 _RUN = jax.jit(episode.over_lines(_line, True))
