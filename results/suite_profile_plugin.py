@@ -6,8 +6,9 @@ each to ``$PROFPLUG_OUT`` (xdist workers append).
 
 Compile work is what JAX's monitoring reports in this process: tracing to a jaxpr,
 lowering to MLIR, the backend's compile (a persistent-cache hit skips the last), and
-the number of backend compiles and cache hits. CLIs a test starts count in its CPU
-seconds (finished children) but not in its compile columns.
+the number of backend compiles and cache hits, and each backend compile of at least
+``_HEAVY_S`` by the name of the function compiled (``heavy``: ``[name, s]``). CLIs a
+test starts count in its CPU seconds (finished children) but not in its compile columns.
 """
 
 import json
@@ -24,14 +25,18 @@ _EVENTS = {
     "/jax/core/compile/backend_compile_duration": "compile_s",
 }
 _acc = {"trace_s": 0.0, "lower_s": 0.0, "compile_s": 0.0, "compiles": 0, "hits": 0}
+_HEAVY_S = 1.0  # backend compiles at least this long are listed by name, per test
+_heavy: list = []
 
 
-def _on_duration(event, duration, **_):
+def _on_duration(event, duration, **kwargs):
     key = _EVENTS.get(event)
     if key:
         _acc[key] += duration
         if key == "compile_s":
             _acc["compiles"] += 1
+            if duration >= _HEAVY_S:
+                _heavy.append([str(kwargs.get("fun_name", "?")), round(duration, 2)])
 
 
 def _on_event(event, **_):
@@ -51,6 +56,7 @@ def _cpu():
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     before = dict(_acc)
+    _heavy.clear()
     cpu, wall = _cpu(), time.time()
     yield
     row = {k: _acc[k] - before[k] for k in _acc}
@@ -60,6 +66,7 @@ def pytest_runtest_protocol(item, nextitem):
         cpu=_cpu() - cpu,
         wall=time.time() - wall,
         pid=os.getpid(),
+        heavy=list(_heavy),
     )
     with open(OUT, "a") as fh:
         fh.write(json.dumps(row) + "\n")
