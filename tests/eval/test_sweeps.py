@@ -29,16 +29,29 @@ def _traces(tmp_path):
 
 OPTS = replay.ReplayOptions(warmup_s=60.0)
 
+# The module's tests share their compiled programs: every sweep of 2 grid points on the
+# 2 traces runs its 4 lines in one call (the CLI's default chunk), so each controller's
+# sweeper is one program (feedforward's here, in the CLI's tests and the box-phase sweep;
+# constant's in the padding test, the by-folder and the several-controllers tests). The
+# padding and chunking of the lines are the padding test's claim.
 
-def test_a_swept_line_equals_its_single_replay(tmp_path):
+
+@pytest.fixture(scope="module")
+def ff_runner():
+    """eval.run's one-line runner of the feed-forward (64 steps), one jitted function for
+    the module: each static config (warm-up) compiles once."""
+    return replay.make_runner(ec.parse("feedforward").make, 64)
+
+
+def test_a_swept_line_equals_its_single_replay(tmp_path, ff_runner):
     traces = _traces(tmp_path)
     spec = ec.parse("feedforward")
     points = es.grid([es.parse_set("delta_s=0,8")])
-    rows = es.sweep(spec, traces, points, OPTS, chunk=3)
+    rows = es.sweep(spec, traces, points, OPTS, chunk=0)  # every line in one call
     assert len(rows) == 4 and rows[1]["delta_s"] == 0.0 and rows[1]["name"] == "stop"
     cfg = EnvConfig()
     capacity = ts.trace_capacity(max(int((t.lanes == 0).sum()) for t in traces))
-    runner = replay.make_runner(spec.make, 64)
+    runner = ff_runner
     for row in rows:
         trace = next(t for t in traces if t.name == row["name"])
         params = replay.trace_params(trace, cfg, capacity, delta_s=row["delta_s"])
@@ -54,7 +67,7 @@ def test_a_swept_line_equals_its_single_replay(tmp_path):
 
 def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
     traces = _traces(tmp_path)
-    spec = ec.parse("constant:0.13")
+    spec = ec.parse("constant")  # chunks of 4: the CLI's constant sweeps' program
     cfg = EnvConfig(warmup_array=True)
     capacity = ts.trace_capacity(80)
     lines = []
@@ -71,11 +84,11 @@ def test_padding_and_chunks_do_not_change_results_and_compile_once(tmp_path):
     assert sweeper._cache_size() == 1  # one program for every delay and warm-up
 
 
-def test_a_box_phase_sweep_equals_eval_run_at_each_warmup_and_adds_up(tmp_path, capsys):
+def test_a_box_phase_sweep_equals_eval_run_at_each_warmup_and_adds_up(tmp_path, capsys, ff_runner):
     traces = _traces(tmp_path)
     paths = [str(tmp_path / f"{t.name}.csv") for t in traces]
     out = tmp_path / "phases.json"
-    argv = ["--controller", "constant", "--set", "warmup_s=60,63", "--trace", *paths]
+    argv = ["--controller", "feedforward", "--set", "warmup_s=60,63", "--trace", *paths]
     assert es.main([*argv, "--warmup", "62", "--no-progress"]) == 2
     assert "not both" in capsys.readouterr().err
     assert es.main([*argv, "--json", str(out), "--no-progress"]) == 0
@@ -89,7 +102,7 @@ def test_a_box_phase_sweep_equals_eval_run_at_each_warmup_and_adds_up(tmp_path, 
         (63.0, "stop"),
     ]
     capacity = ts.trace_capacity(max(int((t.lanes == 0).sum()) for t in traces))
-    runner = replay.make_runner(ec.parse("constant").make, 64)
+    runner = ff_runner  # eval.run's program at each (static) warm-up
     for row in rows:
         trace = next(t for t in traces if t.name == row["name"])
         params = replay.trace_params(trace, EnvConfig(warmup_s=row["warmup_s"]), capacity)
@@ -215,7 +228,7 @@ def test_several_controllers_in_one_sweep_equal_each_swept_alone(tmp_path, capsy
     assert text[2].count("all met") == 2 and len(text) == 3 + 2  # header, 2 grid points
     doc = json.loads(out.read_text())
     assert doc["controllers"] == ["constant", "feedforward"] and len(doc["rows"]) == 8
-    alone = es.sweep(ec.parse("constant"), traces, es.grid([es.parse_set("delta_s=0,8")]), OPTS, 3)
+    alone = es.sweep(ec.parse("constant"), traces, es.grid([es.parse_set("delta_s=0,8")]), OPTS)
     mine = [r for r in doc["rows"] if r["controller"] == "constant"]
     ints = [k for k, v in alone[0].items() if isinstance(v, int) and not isinstance(v, bool)]
     assert len(ints) > 10
