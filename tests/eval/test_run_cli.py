@@ -96,13 +96,15 @@ def test_nominal_constant_runs(tmp_path, capsys):
 
 
 def test_json_output(tmp_path, capsys):
-    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(240))
+    # The nominal constant on the 50-s trace of the tests beside it: eval.run's program
+    # of theirs (the same controller, log length and warm-up).
+    times = "\n".join(f"{0.5 * i:.3f},{i % 2}" for i in range(100))
     trace = _write(tmp_path / "short.csv", "time_s,lane\n" + times + "\n")
     out = tmp_path / "res.json"
     code = er.main(
         [
             "--controller",
-            "constant:0.14",
+            "constant",
             "--trace",
             trace,
             "--json",
@@ -152,8 +154,8 @@ def test_json_output(tmp_path, capsys):
         "ms_per_sim_s",
     ):
         assert key in row, key
-    assert row["name"] == "short" and row["products_detected"] == 240
-    assert row["duration_s"] == 120.0
+    assert row["name"] == "short" and row["products_detected"] == 100
+    assert row["duration_s"] == 50.0
     assert row["products_detected"] == (
         row["products_packed"] + row["products_lost"] + row["products_in_machine"]
     )
