@@ -31,9 +31,9 @@ OPTS = replay.ReplayOptions(warmup_s=60.0)
 
 # The module's tests share their compiled programs: every sweep of 2 grid points on the
 # 2 traces runs its 4 lines in one call (the CLI's default chunk), so each controller's
-# sweeper is one program (feedforward's here, in the CLI's tests and the box-phase sweep;
-# constant's in the padding test, the by-folder and the several-controllers tests). The
-# padding and chunking of the lines are the padding test's claim.
+# sweeper is one program (feedforward's in the single-replay, CLI, box-phase and
+# several-controllers tests; constant's in the padding, by-folder and several-controllers
+# tests). The padding and chunking of the lines are the padding test's claim.
 
 
 @pytest.fixture(scope="module")
