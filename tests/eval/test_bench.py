@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from eval import bench
 from packline import env
@@ -156,12 +157,19 @@ def test_the_batched_target_reads_the_faster_layout():
 
 def test_one_at_a_time_gives_the_bits_of_the_vmapped_lines():
     params = env.make_params()
-    state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
-        jax.random.split(jax.random.PRNGKey(2), 2), params
-    )
+    mesh = Mesh(jax.devices()[:1], ("lines",))
+    # The two lines' start states, each from the one-line reset that bench.benchmark(1, ...)
+    # compiles (the same program, keys placed alike: test_one_line_runs_on_one_device
+    # finds it compiled); a line's reset does not depend on the other lines.
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
+    one = NamedSharding(mesh, P("lines"))
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    halves = [reset(jax.device_put(keys[i : i + 1], one), params) for i in range(2)]
+    state = jax.jit(
+        lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+    )(*halves)
     actions = jnp.array([[-0.2, 0.1, 0.0], [0.05, -0.1, 0.1]])
     vmapped = bench._roll(params, 3)(state, actions)
-    mesh = Mesh(jax.devices()[:1], ("lines",))
     each = bench._roll(params, 3, mesh)(state, actions)
     # The lines' states bit for bit; the checksum (a float32 sum over each observation)
     # to its rounding: XLA may order that reduction otherwise under vmap, and did on one
