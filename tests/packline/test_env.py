@@ -114,23 +114,25 @@ def test_action_handling(params):
     assert int(s3.counters.actions_nonfinite) == 2
 
 
-def test_the_warm_up_as_an_array_gives_the_static_one():
+def test_the_warm_up_as_an_array_gives_the_static_one(params):
     """With ``warmup_array``, ``warmup_steps`` sets the warm-up in one program for every
-    length: a line warmed 13 steps equals, bit for bit, the static loop of a config that
-    says 13 s, and a batch mixes lengths."""
+    length: a line warmed 10 steps in a config that says 13 s equals, bit for bit, the
+    static loop of a config that says 10 s (the module's ``CFG``, whose program the
+    other tests compile too), and a batch mixes lengths."""
     key = jax.random.PRNGKey(3)
     reset = jax.jit(env.reset)
-    cfg = dataclasses.replace(CFG, warmup_array=True)
-    short, longer = env.make_params(cfg), env.make_params(cfg, warmup_steps=13)
-    want = reset(key, env.make_params(EnvConfig(warmup_s=13.0, history=5)))
-    chex.assert_trees_all_equal(reset(key, longer), want)
+    cfg = dataclasses.replace(CFG, warmup_array=True, warmup_s=13.0)
+    short, longer = env.make_params(cfg, warmup_steps=10), env.make_params(cfg)
+    assert int(short.warmup_steps) == 10 and int(longer.warmup_steps) == 13
+    want = reset(key, params)  # the static 10-s loop
+    chex.assert_trees_all_equal(reset(key, short), want)
     assert int(want.step) == 0
     both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), short, longer)
     batch = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))(key, both)
     # Batched parameters round some float ops of the generator differently (as in
     # test_vmap_equals_loop); the counts are exact.
-    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[1], batch), want)
-    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[0], batch), reset(key, short))
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[0], batch), want)
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[1], batch), reset(key, longer))
     warm_boxes = batch.counters.boxes_entered[:, 1]  # tag 1: entered in the warm-up
     assert int(warm_boxes[1]) > int(warm_boxes[0])
     with pytest.raises(ValueError, match="needs a step"):
