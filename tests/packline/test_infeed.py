@@ -77,20 +77,28 @@ def test_the_counter_leads_the_vision_by_its_lead():
         assert obs[-1, INFLOW[lane]] == pytest.approx(expected, abs=1e-6)
 
 
+@jax.jit
+def _replayed(p, first, lead, ticks):
+    """The counts of ``sc.fill_infeed`` and, at each of ``ticks``, the lanes' products
+    passing the counter and detected (``sc.arrivals``): one program for every lead
+    (``lead``, ``first`` traced, as ``env.reset`` runs them)."""
+    state, counted = sc.fill_infeed(sc.draw(jax.random.PRNGKey(1), p), first, lead, p)
+
+    def body(s, tick):
+        s, passed, arrive = sc.arrivals(s, tick, lead, p)
+        return s, (passed, arrive)
+
+    return counted, jax.lax.scan(body, state, ticks)[1]
+
+
 @pytest.mark.parametrize("lead_s", [8.0, 3.0, 0.0])
 def test_a_replayed_trace_is_detected_at_its_recorded_instants(lead_s):
     times, lanes = synthetic_trace([(60.0, 130.0), (60.0, 110.0)], 120.0, seed=5)
     p = trace_params(times, lanes, counter_lead_s=lead_s, warmup_s=20.0)
     lead = round(lead_s / p.cfg.dt)
     first = -p.cfg.warmup_steps * p.cfg.ticks_per_step
-    state, counted = sc.fill_infeed(sc.draw(jax.random.PRNGKey(1), p), first, lead, p)
     ticks = jnp.arange(first, round(125.0 / p.cfg.dt))
-
-    def body(s, tick):
-        s, passed, arrive = sc.arrivals(s, tick, lead, p)
-        return s, (passed, arrive)
-
-    _, (passed, arrive) = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(state)
+    counted, (passed, arrive) = _replayed(p, jnp.int32(first), jnp.int32(lead), ticks)
     ticks = np.asarray(ticks)
     for lane in (0, 1):
         recorded = np.rint(times[lanes == lane] / p.cfg.dt).astype(int)
@@ -102,40 +110,42 @@ def test_a_replayed_trace_is_detected_at_its_recorded_instants(lead_s):
     assert (int(counted[1]) > 0) == (lead > 0)
 
 
-def test_the_infeed_keeps_an_exact_account_every_step():
-    """counted = detected + on the infeed, by tag, randomised and replayed, every step."""
-    times, lanes = _base()
-    for p in (env.make_params(), trace_params(times, lanes)):
-
-        @jax.jit
-        def balances(key, p=p):
-            s = env.reset(key, p)
-
-            def body(s, _):
-                s, *_ = env.step(s, jnp.float32(0.0), p)
-                return s, (env.infeed_balance(s), sc.on_infeed(s.inflow))
-
-            return jax.lax.scan(body, s, None, length=150)
-
-        final, (residual, on) = balances(jax.random.PRNGKey(2))
-        np.testing.assert_array_equal(np.asarray(residual), 0)
-        assert int(np.asarray(on).sum(axis=1).min()) > 20  # the infeed is never empty
-        assert int(final.counters.counted[0]) > int(final.counters.detected[0]) > 500
+# The next two tests run one program: the trace config (helpers.trace_params' padding,
+# which a randomised line leaves unused) with the warm-up as an array
+# (``warmup_array``, bit-equal to the static loop: tests/packline/test_env.py), so the
+# randomised and the replayed line and the warm-ups of 2, 5, 9 and 60 s share it.
+# Neither test is about the static warm-up loop (the refusals of too-short warm-ups
+# are make_params checks of the static config, kept as such).
+ARRAY_CFG = EnvConfig(warmup_array=True)
+TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
 
 
 @jax.jit
-def _counts_at_start(p):
-    """Counts (int32 [2] per lane) at t = 0 and after steps 1..3, the newest frame at 0
-    and the warm-up's detections (int32 [warm-up ticks, 2])."""
-    state, log = env.reset_logged(jax.random.PRNGKey(4), p)
+def _logged_steps(key, p):
+    """The line at t = 0 and its warm-up's log (``env.reset_logged``), the line after
+    150 steps of action 0, and after each step: the infeed's residual and what is on
+    it (int32 [2] per lane each) and the counts (int32 [2] per lane)."""
+    state, log = env.reset_logged(key, p)
 
     def body(s, _):
         s, *_ = env.step(s, jnp.float32(0.0), p)
-        return s, jnp.sum(s.counts, axis=0)
+        counts = jnp.sum(s.counts, axis=0)
+        return s, (env.infeed_balance(s), sc.on_infeed(s.inflow), counts)
 
-    _, later = jax.lax.scan(body, state, None, length=3)
-    at0 = jnp.sum(state.counts, axis=0)
-    return jnp.concatenate([at0[None], later]), state.history[-1], log["detections"]
+    final, per_step = jax.lax.scan(body, state, None, length=150)
+    return state, log, final, per_step
+
+
+def test_the_infeed_keeps_an_exact_account_every_step():
+    """counted = detected + on the infeed, by tag, randomised and replayed, every step."""
+    times, lanes = _base()
+    randomised = EnvConfig(warmup_array=True, trace_capacity=TRACE_CAPACITY)
+    for p in (env.make_params(randomised), trace_params(times, lanes, ARRAY_CFG)):
+        assert p.cfg == randomised and int(p.warmup_steps) == 60  # one program, 60-s warm-up
+        _, _, final, (residual, on, _) = _logged_steps(jax.random.PRNGKey(2), p)
+        np.testing.assert_array_equal(np.asarray(residual), 0)
+        assert int(np.asarray(on).sum(axis=1).min()) > 20  # the infeed is never empty
+        assert int(final.counters.counted[0]) > int(final.counters.detected[0]) > 500
 
 
 @pytest.mark.parametrize("warmup_s", [2.0, 5.0, 9.0])
@@ -146,10 +156,15 @@ def test_the_counts_at_reset_are_those_of_a_full_infeed(warmup_s):
     times, lanes = _base()
     keep = (lanes == 0) | (times >= 5.0)
     times, lanes = times[keep], lanes[keep]
-    p = trace_params(times, lanes, warmup_s=warmup_s)
-    counts, newest, warm_det = (np.asarray(x) for x in _counts_at_start(p))
+    n_warm = round(warmup_s / ARRAY_CFG.control_s)
+    p = trace_params(times, lanes, ARRAY_CFG, warmup_steps=n_warm)  # the array warm-up
+    state, log, _, (_, _, later) = _logged_steps(jax.random.PRNGKey(4), p)
+    # The counts at t = 0 and after steps 1..3, the newest frame at 0 and the warm-up's
+    # detections (its log's first n_warm rows; the rows past them stay zero).
+    counts = np.concatenate([np.asarray(state.counts).sum(axis=0)[None], np.asarray(later)[:3]])
+    newest, warm_det = np.asarray(state.history[-1]), np.asarray(log["detections"])
     per, dt = p.cfg.ticks_per_step, p.cfg.dt
-    first = -p.cfg.warmup_steps * per
+    first = -n_warm * per
     for lane in (0, 1):
         warm = first + np.flatnonzero(warm_det.reshape(-1, 2)[:, lane])
         ticks = np.concatenate([warm, np.rint(times[lanes == lane] / dt).astype(int)])
