@@ -5,15 +5,46 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from packline import env
+from packline import controllers, env
 from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import EnvConfig, default_scenario, make_params, matched_speed
 from packline.traces import load_validation_traces
-from tests.packline.helpers import run, summary, synthetic_trace, trace_params
+from tests.packline.helpers import summary, synthetic_trace, trace_params
 
 # Steady 127.5/min per lane with two dips; interarrival spread like the recorded traces.
 DIP = [(150.0, 127.5), (60.0, 95.0), (90.0, 127.5), (40.0, 90.0), (160.0, 127.5)]
+
+
+KINDS = ("constant", "baseline", "random")
+TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
+# The randomised lines below at the replays' config (room for a 2048-product trace,
+# which a randomised inflow leaves unused): all runs at a tick share one program.
+RANDOMISED = EnvConfig(trace_capacity=TRACE_CAPACITY)
+
+
+@jax.jit
+def _run(params, key, kind, n, speed):
+    """helpers.run with its kind traced (an index into ``KINDS``)."""
+    k_reset, k_act = jax.random.split(key)
+    state = env.reset(k_reset, params)
+    base = controllers.baseline()
+
+    def body(k, s):
+        rand = jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0)
+        a = jnp.where(kind == 1, base(s, params), rand)
+        a = jnp.where(kind == 0, env.action_of_speed(speed, params), a)
+        s, *_ = env.step(s, a, params)
+        return s
+
+    return jax.lax.fori_loop(0, n, body, state)
+
+
+def run(params, key, kind: str, n, speed=0.142):
+    """helpers.run (kind "constant" at ``speed``, "baseline" or "random"): reset and run
+    ``n`` control steps, the final state; one compiled program for the three kinds."""
+    assert params.cfg.trace_capacity == TRACE_CAPACITY, "a config of this file's program"
+    return _run(params, key, jnp.int32(KINDS.index(kind)), jnp.int32(n), jnp.float32(speed))
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +70,7 @@ def test_inflow_dip_baseline_fills_boxes_but_loses_products_and_brakes(dip):
 
 
 def test_speed_changes_without_planned_delay_invalidate_places():
-    p = env.make_params(delta_s=0.0)
+    p = env.make_params(RANDOMISED, delta_s=0.0)
     m = summary(run(p, jax.random.PRNGKey(1), "random", 200))
     assert m["places_invalidated"] > 0
 
@@ -47,7 +78,7 @@ def test_speed_changes_without_planned_delay_invalidate_places():
 @pytest.mark.parametrize("seed", [2, 3])
 def test_planned_delay_keeps_committed_plans_valid(seed):
     """Jitter off, default delta: no place planned up to creation + gamma + delta fails."""
-    p = env.make_params()
+    p = env.make_params(RANDOMISED)
     final = run(p, jax.random.PRNGKey(seed), "random", 300)
     m = summary(final)
     assert int(final.counters.invalidated_committed.sum()) == 0
@@ -56,7 +87,7 @@ def test_planned_delay_keeps_committed_plans_valid(seed):
 
 def test_jitter_on_can_invalidate_committed_plans():
     """The counter above is able to fail: cycle jitter breaks the guarantee."""
-    p = env.make_params(cycle_cv=0.3)
+    p = env.make_params(RANDOMISED, cycle_cv=0.3)
     final = run(p, jax.random.PRNGKey(4), "random", 300)
     assert int(final.counters.invalidated.sum()) > 0
 
@@ -170,11 +201,12 @@ def test_event_and_stop_probabilities_set_how_often_lanes_pause_and_stop():
     # gaps per episode over both lanes, stop_prob (0 by default: the judged kind) the
     # stoppages; a probability outside [0, 1] is refused.
     e = EnvConfig().scenario_events
+    draw = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))  # one trace for the three
 
     def draws(**over):
         p = make_params(**over)
         keys = jax.random.split(jax.random.PRNGKey(5), 200)
-        d = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))(keys, p)
+        d = draw(keys, p)
         on = np.asarray(d.stop_start < 2**29)
         length = np.asarray(d.stop_end - d.stop_start) * p.cfg.dt
         return on[:, :, :e], on[:, :, e:], length[:, :, :e], np.asarray(d.stop_catchup)
