@@ -29,8 +29,9 @@ def test_conservation_every_tick(pattern):
             actions = -jnp.ones((n,))
         elif pattern == "full":
             actions = jnp.ones((n,))
-        else:
-            actions = jnp.where(jnp.arange(n) // 40 % 2 == 0, -1.0, 1.0)
+        else:  # strong float32 like the others (``where`` of Python floats is weak-typed):
+            # one per_tick program for all four patterns
+            actions = jnp.where(jnp.arange(n) // 40 % 2 == 0, -1.0, 1.0).astype(jnp.float32)
         _, out = per_tick(key, params, actions)
         p, b, detected = out["products"], out["boxes"], out["detected"]
         box_over, prod_over = out["box_overflow"], out["overflow_lost"]
@@ -75,6 +76,9 @@ def _tiny_infeed(params, capacity):
     return params.replace(cfg=dataclasses.replace(params.cfg, infeed_capacity=capacity))
 
 
+TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
+
+
 @jax.jit
 def _per_step(params):
     state = env.reset(jax.random.PRNGKey(0), params)
@@ -100,6 +104,7 @@ def test_a_full_infeed_drops_and_counts_every_product_it_cannot_hold():
     times = np.array([10.0, 10.1, 10.2, 10.3, 20.0])
     lanes = np.array([0, 0, 0, 0, 1])
     p = _tiny_infeed(trace_params(times, lanes, counter_lead_s=1.0), 2)
+    assert p.cfg.trace_capacity == TRACE_CAPACITY  # the next test's config
     final, ((p_res, b_res), infeed_res, direct, overflow) = _per_step(p)
     np.testing.assert_array_equal(np.asarray(p_res), 0)
     np.testing.assert_array_equal(np.asarray(b_res), 0)
@@ -113,10 +118,14 @@ def test_a_full_infeed_drops_and_counts_every_product_it_cannot_hold():
 
 
 def test_conservation_holds_with_a_randomised_infeed_overflowing():
-    """A randomised episode on a ring of 8 (17 products of a lane are on the infeed):
-    every product the ring cannot hold is counted, warm-up and run, never lost silently."""
+    """A randomised episode on a ring of 2 (17 products of a lane are on the infeed):
+    every product the ring cannot hold is counted, warm-up and run, never lost silently.
+
+    The config is the previous test's (a ring of 2, room for a 2048-product trace that
+    the randomised inflow leaves unused), so both run one compiled ``_per_step``."""
+    cfg = EnvConfig(trace_capacity=TRACE_CAPACITY)
     final, ((p_res, b_res), infeed_res, direct, overflow) = _per_step(
-        _tiny_infeed(env.make_params(), 8)
+        _tiny_infeed(env.make_params(cfg), 2)
     )
     np.testing.assert_array_equal(np.asarray(p_res), 0)
     np.testing.assert_array_equal(np.asarray(b_res), 0)
