@@ -62,8 +62,9 @@ def test_own_recordings_load_and_the_fraction_sets_how_many_episodes_replay(tmp_
         PPOConfig(train_traces=str(tmp_path))
 
 
-def _episode_detections(params, key, steps):
-    """(kind, detection ticks of each lane from t = 0) of one episode."""
+def _episode_detections(params, steps):
+    """``detect(key) -> (kind, detection ticks of each lane from t = 0)`` of one episode;
+    one jitted episode for every key (traced and compiled once)."""
 
     @jax.jit
     def go(key):
@@ -75,10 +76,13 @@ def _episode_detections(params, key, steps):
 
         return s, jax.lax.scan(body, s, None, length=steps)[1]
 
-    s0 = jax.jit(penv.reset)(key, params)
-    _, det = go(key)
-    det = np.asarray(det).reshape(-1, 2)
-    return sc.episode_kind(s0.inflow.seed, params), [np.flatnonzero(det[:, k]) for k in (0, 1)]
+    def detect(key):
+        s0 = jax.jit(penv.reset)(key, params)
+        _, det = go(key)
+        det = np.asarray(det).reshape(-1, 2)
+        return sc.episode_kind(s0.inflow.seed, params), [np.flatnonzero(det[:, k]) for k in (0, 1)]
+
+    return detect
 
 
 def test_an_episode_from_a_recording_detects_exactly_the_window(tmp_path):
@@ -88,8 +92,9 @@ def test_an_episode_from_a_recording_detects_exactly_the_window(tmp_path):
     dt, steps = p.cfg.dt, 200
     per = p.cfg.ticks_per_step
     starts = set()
+    detect = _episode_detections(p, steps)
     for seed in range(3):
-        kind, got = _episode_detections(p, jax.random.PRNGKey(seed), steps)
+        kind, got = detect(jax.random.PRNGKey(seed))
         assert bool(kind.use_rec) and int(kind.window_s) == 200
         start = int(kind.rec_start_s)
         starts.add(start)
