@@ -1,6 +1,8 @@
 """The infeed counter: 8 s ahead of the vision, its own exact account, and the
 observation's inflow features reading it (machine.md, revised 2026-12-16)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,17 +17,50 @@ from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import EnvConfig
 from packline.traces import load_validation_traces
-from tests.packline.helpers import run, synthetic_trace, trace_params
+from tests.packline.helpers import synthetic_trace, trace_params
 
 K = 90  # the control instant compared (s)
 INFLOW = [2, 3]  # newest frame: inflow features of lane 0 and lane 1
 PRODUCTS = [5, 6, 8, 9]  # newest frame: product distances and their presence flags
 
 
-def _observe_at(times, lanes, k=K, **over):
-    p = trace_params(times, lanes, **over)
-    state = run(p, jax.random.PRNGKey(0), "constant", k, float(p.v_nominal))
-    return np.asarray(env.observe(state, p)).reshape(p.cfg.history, -1)
+# The line tests of this file (but the counterff one) run one program, _logged_run: the
+# trace config (helpers.trace_params' padding, which a randomised line leaves unused)
+# with the warm-up as an array (``warmup_array``, bit-equal to the static loop:
+# tests/packline/test_env.py), so the randomised and the replayed lines, the constant
+# speed and action 0, and the warm-ups of 2, 5, 9 and 60 s share it (the vision's
+# features are a config of their own). None of them is about the static warm-up loop
+# (the refusals of too-short warm-ups are make_params checks of the static config,
+# kept as such).
+ARRAY_CFG = EnvConfig(warmup_array=True)
+TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
+STEPS = 150  # control steps of every _logged_run
+
+
+@jax.jit
+def _logged_run(key, p, actions):
+    """The line at t = 0 and its warm-up's log (``env.reset_logged``), the line after
+    one step per action (float32 [STEPS]), and after each step: the infeed's residual
+    and what is on it (int32 [2] per lane each), the counts (int32 [2] per lane) and
+    the observation."""
+    state, log = env.reset_logged(key, p)
+
+    def body(s, a):
+        s, obs, *_ = env.step(s, a, p)
+        counts = jnp.sum(s.counts, axis=0)
+        return s, (env.infeed_balance(s), sc.on_infeed(s.inflow), counts, obs)
+
+    final, per_step = jax.lax.scan(body, state, actions)
+    return state, log, final, per_step
+
+
+def _observe_at(times, lanes, k=K, source="counter", **over):
+    """The observation (a frame a row) at k of a replay at the nominal speed."""
+    cfg = dataclasses.replace(ARRAY_CFG, inflow_source=source)
+    p = trace_params(times, lanes, cfg, **over)
+    actions = jnp.full((STEPS,), env.action_of_speed(p.v_nominal, p), jnp.float32)
+    obs = _logged_run(jax.random.PRNGKey(0), p, actions)[3][3]
+    return np.asarray(obs[k - 1]).reshape(p.cfg.history, -1)  # after k steps
 
 
 def _base():
@@ -59,9 +94,8 @@ def test_what_passed_the_counter_before_k_moves_only_the_inflow_feature():
 def test_vision_source_counts_detections_instead():
     times, lanes = _base()
     on_infeed = (times >= K + 1.0) & (times < K + 7.0) & (lanes == 1)
-    cfg = EnvConfig(inflow_source="vision")
-    a = _observe_at(times, lanes, cfg=cfg)
-    b = _observe_at(times[~on_infeed], lanes[~on_infeed], cfg=cfg)
+    a = _observe_at(times, lanes, source="vision")
+    b = _observe_at(times[~on_infeed], lanes[~on_infeed], source="vision")
     np.testing.assert_array_equal(a, b)  # not detected yet: the vision has not seen them
     with pytest.raises(ValueError, match="inflow_source"):
         EnvConfig(inflow_source="camera")
@@ -110,39 +144,14 @@ def test_a_replayed_trace_is_detected_at_its_recorded_instants(lead_s):
     assert (int(counted[1]) > 0) == (lead > 0)
 
 
-# The next two tests run one program: the trace config (helpers.trace_params' padding,
-# which a randomised line leaves unused) with the warm-up as an array
-# (``warmup_array``, bit-equal to the static loop: tests/packline/test_env.py), so the
-# randomised and the replayed line and the warm-ups of 2, 5, 9 and 60 s share it.
-# Neither test is about the static warm-up loop (the refusals of too-short warm-ups
-# are make_params checks of the static config, kept as such).
-ARRAY_CFG = EnvConfig(warmup_array=True)
-TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
-
-
-@jax.jit
-def _logged_steps(key, p):
-    """The line at t = 0 and its warm-up's log (``env.reset_logged``), the line after
-    150 steps of action 0, and after each step: the infeed's residual and what is on
-    it (int32 [2] per lane each) and the counts (int32 [2] per lane)."""
-    state, log = env.reset_logged(key, p)
-
-    def body(s, _):
-        s, *_ = env.step(s, jnp.float32(0.0), p)
-        counts = jnp.sum(s.counts, axis=0)
-        return s, (env.infeed_balance(s), sc.on_infeed(s.inflow), counts)
-
-    final, per_step = jax.lax.scan(body, state, None, length=150)
-    return state, log, final, per_step
-
-
 def test_the_infeed_keeps_an_exact_account_every_step():
     """counted = detected + on the infeed, by tag, randomised and replayed, every step."""
     times, lanes = _base()
     randomised = EnvConfig(warmup_array=True, trace_capacity=TRACE_CAPACITY)
     for p in (env.make_params(randomised), trace_params(times, lanes, ARRAY_CFG)):
         assert p.cfg == randomised and int(p.warmup_steps) == 60  # one program, 60-s warm-up
-        _, _, final, (residual, on, _) = _logged_steps(jax.random.PRNGKey(2), p)
+        zero = jnp.zeros((STEPS,), jnp.float32)
+        _, _, final, (residual, on, _, _) = _logged_run(jax.random.PRNGKey(2), p, zero)
         np.testing.assert_array_equal(np.asarray(residual), 0)
         assert int(np.asarray(on).sum(axis=1).min()) > 20  # the infeed is never empty
         assert int(final.counters.counted[0]) > int(final.counters.detected[0]) > 500
@@ -158,7 +167,8 @@ def test_the_counts_at_reset_are_those_of_a_full_infeed(warmup_s):
     times, lanes = times[keep], lanes[keep]
     n_warm = round(warmup_s / ARRAY_CFG.control_s)
     p = trace_params(times, lanes, ARRAY_CFG, warmup_steps=n_warm)  # the array warm-up
-    state, log, _, (_, _, later) = _logged_steps(jax.random.PRNGKey(4), p)
+    zero = jnp.zeros((STEPS,), jnp.float32)
+    state, log, _, (_, _, later, _) = _logged_run(jax.random.PRNGKey(4), p, zero)
     # The counts at t = 0 and after steps 1..3, the newest frame at 0 and the warm-up's
     # detections (its log's first n_warm rows; the rows past them stay zero).
     counts = np.concatenate([np.asarray(state.counts).sum(axis=0)[None], np.asarray(later)[:3]])
