@@ -1,6 +1,7 @@
 """Per-file and per-test tables of ``suite_profile_plugin``'s JSON lines.
 
-python results/suite_profile.py /tmp/p.jsonl [--tests N]
+python results/suite_profile.py /tmp/p.jsonl [--tests N] [--heavy N]
+python results/suite_profile.py AFTER.jsonl --before BEFORE.jsonl
 """
 
 import argparse
@@ -49,13 +50,36 @@ def compare(before: dict[str, dict], after: dict[str, dict]) -> None:
     )
 
 
+def heavy(rows: list[dict], n: int) -> None:
+    """The compiles of a second or more by the function compiled: seconds, count and the
+    files that compile it most (rows without ``heavy``, from before it was recorded, add
+    nothing)."""
+    secs: dict[str, float] = collections.defaultdict(float)
+    count: collections.Counter = collections.Counter()
+    files: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for r in rows:
+        for name, s in r.get("heavy", []):
+            secs[name] += s
+            count[name] += 1
+            files[name][r["file"].rsplit("/", 1)[-1].removesuffix(".py")] += s
+    print(f"compiles of >= 1 s: {sum(count.values())}, {sum(secs.values()):.1f} s")
+    print(f"{'seconds':>8} {'count':>5}  {'function':<28} files (seconds)")
+    for name in sorted(secs, key=lambda k: -secs[k])[:n]:
+        top = ", ".join(f"{f} {v:.0f}" for f, v in files[name].most_common(6))
+        print(f"{secs[name]:8.1f} {count[name]:5d}  {name[:28]:<28} {top}")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("jsonl")
     ap.add_argument("--tests", type=int, default=40, help="the N heaviest tests (CPU s)")
     ap.add_argument("--before", help="another run's JSON lines: its CPU s per file beside")
+    ap.add_argument("--heavy", type=int, help="the N functions whose compiles cost the most")
     args = ap.parse_args(argv)
     rows = load(args.jsonl)
+    if args.heavy:
+        heavy(rows, args.heavy)
+        return
     if args.before:
         compare(per_file(load(args.before)), per_file(rows))
         return
