@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,32 +19,40 @@ def constant_act(speed):
     return act
 
 
-@functools.partial(jax.jit, static_argnames=("kind",))
-def run(params, key, kind: str, n, speed=0.142):
-    """Reset and run ``n`` control steps; returns the final state.
+KINDS = ("constant", "baseline", "counterff", "random")  # run's controllers
 
-    kind: "constant" (``speed`` m/s), "baseline", "counterff", or "random" (uniform actions in
-    [-1, 1] changing every step, from ``key``). ``n`` is traced (a loop to a run-time
-    bound), so runs of one kind and shape share one compiled program whatever their length.
-    """
+
+@jax.jit
+def _run(params, key, kind, n, speed):
+    """:func:`run` with its kind traced (an index into ``KINDS``)."""
     k_reset, k_act = jax.random.split(key)
     state = env.reset(k_reset, params)
     base = controllers.baseline()
     counterff = controllers.counter_feed_forward()
 
     def body(k, s):
-        if kind == "constant":
-            a = env.action_of_speed(speed, params)
-        elif kind == "baseline":
-            a = base(s, params)
-        elif kind == "counterff":
-            a = counterff(s, params)
-        else:
-            a = jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0)
-        s, *_ = env.step(s, a, params)
+        acts = [
+            env.action_of_speed(speed, params),
+            base(s, params),
+            counterff(s, params),
+            jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0),
+        ]
+        s, *_ = env.step(s, jnp.asarray(acts, jnp.float32)[kind], params)
         return s
 
-    return jax.lax.fori_loop(0, jnp.asarray(n, jnp.int32), body, state)
+    return jax.lax.fori_loop(0, n, body, state)
+
+
+def run(params, key, kind: str, n, speed=0.142):
+    """Reset and run ``n`` control steps; returns the final state.
+
+    kind: "constant" (``speed`` m/s), "baseline", "counterff", or "random" (uniform actions in
+    [-1, 1] changing every step, from ``key``). The kind, ``n`` and ``speed`` are traced, so
+    every run of one config shares one compiled program (each step computes every kind's
+    action and takes the one asked for: the same action, so the same bits, as a runner of
+    that kind alone).
+    """
+    return _run(params, key, jnp.int32(KINDS.index(kind)), jnp.int32(n), jnp.float32(speed))
 
 
 @jax.jit

@@ -5,46 +5,21 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from packline import controllers, env
+from packline import env
 from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import EnvConfig, default_scenario, make_params, matched_speed
 from packline.traces import load_validation_traces
-from tests.packline.helpers import summary, synthetic_trace, trace_params
+from tests.packline.helpers import run, summary, synthetic_trace, trace_params
 
 # Steady 127.5/min per lane with two dips; interarrival spread like the recorded traces.
 DIP = [(150.0, 127.5), (60.0, 95.0), (90.0, 127.5), (40.0, 90.0), (160.0, 127.5)]
 
 
-KINDS = ("constant", "baseline", "random")
-TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
 # The randomised lines below at the replays' config (room for a 2048-product trace,
-# which a randomised inflow leaves unused): all runs at a tick share one program.
-RANDOMISED = EnvConfig(trace_capacity=TRACE_CAPACITY)
-
-
-@jax.jit
-def _run(params, key, kind, n, speed):
-    """helpers.run with its kind traced (an index into ``KINDS``)."""
-    k_reset, k_act = jax.random.split(key)
-    state = env.reset(k_reset, params)
-    base = controllers.baseline()
-
-    def body(k, s):
-        rand = jax.random.uniform(jax.random.fold_in(k_act, k), (), minval=-1.0, maxval=1.0)
-        a = jnp.where(kind == 1, base(s, params), rand)
-        a = jnp.where(kind == 0, env.action_of_speed(speed, params), a)
-        s, *_ = env.step(s, a, params)
-        return s
-
-    return jax.lax.fori_loop(0, n, body, state)
-
-
-def run(params, key, kind: str, n, speed=0.142):
-    """helpers.run (kind "constant" at ``speed``, "baseline" or "random"): reset and run
-    ``n`` control steps, the final state; one compiled program for the three kinds."""
-    assert params.cfg.trace_capacity == TRACE_CAPACITY, "a config of this file's program"
-    return _run(params, key, jnp.int32(KINDS.index(kind)), jnp.int32(n), jnp.float32(speed))
+# which a randomised inflow leaves unused): every run at a tick shares one program of
+# helpers.run.
+RANDOMISED = EnvConfig(trace_capacity=2048)
 
 
 @pytest.fixture(scope="module")
