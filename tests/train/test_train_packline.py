@@ -18,11 +18,11 @@ NOMINAL_ACTION = 2.0 * 0.142 / 0.30 - 1.0  # 0.142 m/s on [0, 0.30] m/s
 
 
 def _evaluate_both(params, trained_act, keys):
-    """`train.evaluate.evaluate`'s episodes (its `_episode`: reset, then EPISODE_S steps)
-    of the trained policy and of the constant nominal action, on the same scenarios
-    `keys`, in one program: vmapped over which policy acts, then over the keys (one
-    compile in place of two). The nominal episodes act the constant exactly (a select
-    of it), as `constant_action(NOMINAL_ACTION)` does.
+    """`train.evaluate.evaluate`'s episodes (its `_episode`: reset, then EPISODE_S steps,
+    vmapped over `keys`) of the trained policy and of the constant nominal action, on
+    the same scenarios, in one program (one compile in place of two): a loop over which
+    policy acts (`lax.map`), its body the keys' vmapped episodes. The nominal episodes
+    act the constant exactly (a select of it), as `constant_action(NOMINAL_ACTION)` does.
 
     Returns:
         (trained, nominal): dicts of numpy [K] as `evaluate` returns them.
@@ -34,9 +34,11 @@ def _evaluate_both(params, trained_act, keys):
 
         return _episode(key, act, EPISODE_S, env=penv, env_params=params)
 
-    both = jax.jit(jax.vmap(lambda flag: jax.vmap(lambda k: run(flag, k))(keys)))
-    out = jax.device_get(both(jnp.array([True, False])))
-    return ({k: v[i] for k, v in out.items()} for i in (0, 1))
+    def both(flags, keys):
+        return jax.lax.map(lambda flag: jax.vmap(lambda k: run(flag, k))(keys), flags)
+
+    out = jax.device_get(jax.jit(both)(jnp.array([True, False]), keys))
+    return ({n: v[i] for n, v in out.items()} for i in (0, 1))
 
 
 def test_short_training_beats_nominal_speed():
