@@ -23,3 +23,39 @@ def select_lines(mask: jnp.ndarray, new, old):
         return jnp.where(m, n, o)
 
     return jax.tree_util.tree_map(pick, new, old)
+
+
+def batched_like(tree, ref):
+    """``tree`` unchanged; under ``vmap``, every leaf batched when ``ref`` is.
+
+    A ``lax.scan`` under ``vmap`` traces its body again each time a carry that entered
+    unbatched comes out batched (the line's contents, after a step of a batched
+    scenario), so a loop whose carry starts as constants is traced twice, and a loop
+    inside it four times. Batching those carries before the loop, as the scan itself
+    would on its second pass (a ``broadcast_in_dim``), traces it once. Outside
+    ``vmap`` this is the identity, with no operation in the program.
+
+    Args:
+        tree: pytree of arrays.
+        ref: pytree of arrays; if any leaf is batched, so is every leaf of the result.
+
+    Returns:
+        ``tree``.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def same(tree, ref):
+        return tree
+
+    @same.def_vmap
+    def rule(axis_size, in_batched, tree, ref):
+        if not any(jax.tree_util.tree_leaves(in_batched[1])):
+            return tree, in_batched[0]
+
+        def batch(x, b):
+            return x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
+
+        out = jax.tree_util.tree_map(batch, tree, in_batched[0])
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return same(tree, ref)

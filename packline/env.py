@@ -21,6 +21,7 @@ from packline import observation as ob
 from packline import products as pr
 from packline import robots as rbt
 from packline import scenarios as sc
+from packline.batching import batched_like
 from packline.config import EnvParams, make_params, matched_speed
 from packline.reward import reward as penalty
 from packline.scheduler import plan
@@ -190,8 +191,7 @@ def _run_ticks(state: EnvState, table, params: EnvParams, tk: Ticks):
         state.boxes,
         state.inflow,
         state.counters,
-        jnp.zeros((lanes,), jnp.int32),
-        jnp.zeros((lanes,), jnp.int32),
+        *batched_like((jnp.zeros((lanes,), jnp.int32),) * 2, state.counts),
     )
     carry, detections = jax.lax.scan(
         lambda cr, i: _tick(cr, i, table, step_tick, params, tk), carry, jnp.arange(n)
@@ -336,6 +336,9 @@ def _reset(key: jax.Array, params: EnvParams, log_rows: int):
         history=jnp.zeros((cfg.history, cfg.n_features), jnp.float32),
         counters=mt.init().replace(counted=counted, infeed_overflow=inflow.infeed.dropped),
     )
+    # The line's contents, batched as the scenario is (see batching.batched_like); the
+    # step counter stays as it is (a cond reads it).
+    state = batched_like(state.replace(step=None), (k_state, inflow)).replace(step=state.step)
     if not cfg.warmup_array:  # the static loop the shipped policies trained with
 
         def warm_scan(s, _):

@@ -15,6 +15,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from packline.batching import batched_like
+
 
 class Step(NamedTuple):
     """What one control step gives the fold.
@@ -65,6 +67,7 @@ def fold_steps(step_fn, state, params, act: Act, n_steps, fold: Fold, init):
         after, obs, reward, _, _, info = step_fn(before, action, params)
         return after, fold(carry, Step(k, before, action, after, obs, reward, info))
 
+    init = batched_like(init, state)  # one trace of the loop under vmap (see batched_like)
     return jax.lax.fori_loop(0, n_steps, body, (state, init))
 
 

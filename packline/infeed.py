@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from packline.batching import batched_like
 from packline.metrics import by_tag
 
 
@@ -127,7 +128,8 @@ def fill(q: Infeed, src, emit, first_tick, lead):
         qq, _ = push(qq, put, g)
         return qq, s, n + by_tag(put, jnp.full(put.shape, g < 0))
 
-    return jax.lax.fori_loop(0, lead, body, (q, src, jnp.zeros((2,), jnp.int32)))
+    start = batched_like((q, src, jnp.zeros((2,), jnp.int32)), src)  # batching.batched_like
+    return jax.lax.fori_loop(0, lead, body, start)
 
 
 def live(q: Infeed) -> jnp.ndarray:
