@@ -1,4 +1,5 @@
-"""Batches of lines: per-line selection between two pytrees (auto-reset)."""
+"""Batches of lines: per-line selection between two pytrees (auto-reset), and loop carries
+batched before a loop under ``vmap`` so that it is traced once (:func:`batched_like`)."""
 
 from __future__ import annotations
 
