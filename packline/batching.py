@@ -43,20 +43,22 @@ def batched_like(tree, ref):
     Returns:
         ``tree``.
     """
+    return _same(tree, ref)
 
-    @jax.custom_batching.custom_vmap
-    def same(tree, ref):
-        return tree
 
-    @same.def_vmap
-    def rule(axis_size, in_batched, tree, ref):
-        if not any(jax.tree_util.tree_leaves(in_batched[1])):
-            return tree, in_batched[0]
+@jax.custom_batching.custom_vmap
+def _same(tree, ref):
+    return tree
 
-        def batch(x, b):
-            return x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
 
-        out = jax.tree_util.tree_map(batch, tree, in_batched[0])
-        return out, jax.tree_util.tree_map(lambda _: True, out)
+@_same.def_vmap
+def _batch_unless_batched(axis_size, in_batched, tree, ref):
+    """:func:`batched_like`'s rule: every unbatched leaf broadcast when ``ref`` is batched."""
+    if not any(jax.tree_util.tree_leaves(in_batched[1])):
+        return tree, in_batched[0]
 
-    return same(tree, ref)
+    def batch(x, b):
+        return x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
+
+    out = jax.tree_util.tree_map(batch, tree, in_batched[0])
+    return out, jax.tree_util.tree_map(lambda _: True, out)
