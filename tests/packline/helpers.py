@@ -90,7 +90,12 @@ def summary(state) -> dict:
     return out
 
 
-def trace_params(times, lanes, cfg: EnvConfig | None = None, capacity: int = 2048, **over):
+TRACE_CAPACITY = 2048  # trace_params' padded length per lane
+
+
+def trace_params(
+    times, lanes, cfg: EnvConfig | None = None, capacity: int = TRACE_CAPACITY, **over
+):
     """Params replaying (times, lanes) exactly."""
     scen, cfg = ts.trace_scenario(times, lanes, cfg or EnvConfig(), "test", capacity)
     return env.make_params(cfg, scen, **over)

@@ -11,7 +11,7 @@ from packline import env
 from packline import metrics as mt
 from packline import scenarios as sc
 from packline.config import EnvConfig
-from tests.packline.helpers import per_tick, trace_params
+from tests.packline.helpers import TRACE_CAPACITY, per_tick, trace_params
 
 # One control step per tick, so the state is inspected after every tick.
 TICK_CFG = EnvConfig(control_s=0.05, max_delay_steps=24, inflow_window_s=10.0, warmup_s=30.0)
@@ -74,9 +74,6 @@ def test_conservation_default_tick_many_seeds():
 def _tiny_infeed(params, capacity):
     """``params`` with an infeed ring of ``capacity``: past the host check, as by replace."""
     return params.replace(cfg=dataclasses.replace(params.cfg, infeed_capacity=capacity))
-
-
-TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
 
 
 @jax.jit

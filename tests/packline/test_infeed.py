@@ -17,7 +17,7 @@ from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import EnvConfig
 from packline.traces import load_validation_traces
-from tests.packline.helpers import synthetic_trace, trace_params
+from tests.packline.helpers import TRACE_CAPACITY, synthetic_trace, trace_params
 
 K = 90  # the control instant compared (s)
 INFLOW = [2, 3]  # newest frame: inflow features of lane 0 and lane 1
@@ -33,7 +33,6 @@ PRODUCTS = [5, 6, 8, 9]  # newest frame: product distances and their presence fl
 # (the refusals of too-short warm-ups are make_params checks of the static config,
 # kept as such).
 ARRAY_CFG = EnvConfig(warmup_array=True)
-TRACE_CAPACITY = 2048  # helpers.trace_params' padded length per lane
 STEPS = 150  # control steps of every _logged_run
 
 

@@ -10,7 +10,7 @@ from packline import scenarios as sc
 from packline import trace_scenario as ts
 from packline.config import EnvConfig, default_scenario, make_params, matched_speed
 from packline.traces import load_validation_traces
-from tests.packline.helpers import run, summary, synthetic_trace, trace_params
+from tests.packline.helpers import TRACE_CAPACITY, run, summary, synthetic_trace, trace_params
 
 # Steady 127.5/min per lane with two dips; interarrival spread like the recorded traces.
 DIP = [(150.0, 127.5), (60.0, 95.0), (90.0, 127.5), (40.0, 90.0), (160.0, 127.5)]
@@ -19,7 +19,7 @@ DIP = [(150.0, 127.5), (60.0, 95.0), (90.0, 127.5), (40.0, 90.0), (160.0, 127.5)
 # The randomised lines below at the replays' config (room for a 2048-product trace,
 # which a randomised inflow leaves unused): every run at a tick shares one program of
 # helpers.run.
-RANDOMISED = EnvConfig(trace_capacity=2048)
+RANDOMISED = EnvConfig(trace_capacity=TRACE_CAPACITY)
 
 
 @pytest.fixture(scope="module")
