@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -58,6 +58,41 @@ def evaluate(
         _episode, act_fn=act_fn, num_steps=num_steps, env=env, env_params=env_params
     )
     return jax.device_get(jax.jit(jax.vmap(run))(keys))
+
+
+def evaluate_each(
+    env, env_params, act_fns: Sequence[Callable], keys: jax.Array, num_steps: int
+) -> list[dict[str, np.ndarray]]:
+    """:func:`evaluate` of each policy on the same scenarios, in one compiled program.
+
+    A loop over the policies (``lax.map``) whose body is :func:`evaluate`'s vmapped
+    episodes, the policy acting chosen by ``lax.switch``: one compile for all of them,
+    each episode's actions those of its own policy alone.
+
+    Args:
+        env: env module-like object.
+        env_params: its params.
+        act_fns: pure jittable obs float32 [D] -> action float32 [] in [-1, 1], one per
+            policy.
+        keys: PRNG keys [K], one scenario each, the same for every policy.
+        num_steps: steps per episode (at most the env's episode length).
+
+    Returns:
+        One dict per policy, as :func:`evaluate` returns it.
+    """
+    branches = [lambda obs, f=f: jnp.asarray(f(obs), jnp.float32).reshape(()) for f in act_fns]
+
+    def policy(i):
+        def act(obs):
+            return jax.lax.switch(i, branches, obs)
+
+        run = functools.partial(
+            _episode, act_fn=act, num_steps=num_steps, env=env, env_params=env_params
+        )
+        return jax.vmap(run)(keys)
+
+    out = jax.device_get(jax.jit(lambda ids: jax.lax.map(policy, ids))(jnp.arange(len(branches))))
+    return [{name: v[i] for name, v in out.items()} for i in range(len(branches))]
 
 
 def constant_action(value: float) -> Callable:

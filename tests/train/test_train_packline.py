@@ -3,42 +3,17 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import pytest
 
 from train import ppo
 from train.config import PPOConfig
-from train.evaluate import _episode
+from train.evaluate import constant_action, evaluate_each
 from train.policy import make_policy
 
 penv = pytest.importorskip("packline.env")
 
 EPISODE_S = 300
 NOMINAL_ACTION = 2.0 * 0.142 / 0.30 - 1.0  # 0.142 m/s on [0, 0.30] m/s
-
-
-def _evaluate_both(params, trained_act, keys):
-    """`train.evaluate.evaluate`'s episodes (its `_episode`: reset, then EPISODE_S steps,
-    vmapped over `keys`) of the trained policy and of the constant nominal action, on
-    the same scenarios, in one program (one compile in place of two): a loop over which
-    policy acts (`lax.map`), its body the keys' vmapped episodes. The nominal episodes
-    act the constant exactly (a select of it), as `constant_action(NOMINAL_ACTION)` does.
-
-    Returns:
-        (trained, nominal): dicts of numpy [K] as `evaluate` returns them.
-    """
-
-    def run(use_trained, key):
-        def act(obs):
-            return jnp.where(use_trained, trained_act(obs), jnp.float32(NOMINAL_ACTION))
-
-        return _episode(key, act, EPISODE_S, env=penv, env_params=params)
-
-    def both(flags, keys):
-        return jax.lax.map(lambda flag: jax.vmap(lambda k: run(flag, k))(keys), flags)
-
-    out = jax.device_get(jax.jit(both)(jnp.array([True, False]), keys))
-    return ({n: v[i] for n, v in out.items()} for i in (0, 1))
 
 
 def test_short_training_beats_nominal_speed():
@@ -62,7 +37,8 @@ def test_short_training_beats_nominal_speed():
     params = penv.make_params(**cfg.env_kwargs)
     keys = jax.random.split(jax.random.PRNGKey(20240), 16)  # 16 fixed scenarios
     policy = make_policy(result.state.params, result.state.norm, cfg)
-    trained, nominal = _evaluate_both(params, lambda obs: policy.act(obs, params), keys)
+    acts = [lambda obs: policy.act(obs, params), constant_action(NOMINAL_ACTION)]
+    trained, nominal = evaluate_each(penv, params, acts, keys, EPISODE_S)  # one program
     print(
         f"mean return trained {trained['return'].mean():.1f} "
         f"nominal {nominal['return'].mean():.1f}; lost boxes {trained['lost_boxes'].mean()} "
