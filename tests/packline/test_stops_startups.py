@@ -6,6 +6,8 @@ Issue 27 item 3: options of the randomised scenario with their own rates
 ``tests/test_golden.py``).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,13 +17,21 @@ from packline import env
 from packline import products as pr
 from packline import robots as rbt
 from packline import scenarios as sc
-from packline.config import make_params
+from packline.config import EnvConfig, make_params
+from tests.packline.helpers import TRACE_CAPACITY, run
 
 QUIET = dict(event_prob=0.0, drift_amp=0.0, osc_amp=0.0, step_amp=0.0)
+# The lines below at the replays' config (room for a 2048-product trace, which a
+# randomised inflow leaves unused), run by helpers.run: one program for every line of
+# this file, the one test_scenarios' randomised lines run.
+LINE = EnvConfig(trace_capacity=TRACE_CAPACITY)
+DRAWS = 200  # keys per call of _draws: test_scenarios' vmapped draw, the same program
+_draws = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))
+_kinds = jax.jit(jax.vmap(sc.episode_kind, in_axes=(0, None)))  # one trace per seed count
 
 
-def _source_run(state, params, seconds):
-    """The source alone from tick 0: (emit bool [T, 2], backlog float32 [T, 2])."""
+@functools.partial(jax.jit, static_argnums=2)
+def _source_scan(state, params, n_ticks):
     per = params.cfg.ticks_per_step
 
     def body(s, tick):
@@ -29,15 +39,20 @@ def _source_run(state, params, seconds):
         s, emit = sc._source(s, tick, params)
         return s, (emit, s.backlog)
 
-    ticks = jnp.arange(round(seconds / params.cfg.dt), dtype=jnp.int32)
-    _, (emit, backlog) = jax.jit(lambda s: jax.lax.scan(body, s, ticks))(state)
+    return jax.lax.scan(body, state, jnp.arange(n_ticks, dtype=jnp.int32))[1]
+
+
+def _source_run(state, params, seconds):
+    """The source alone from tick 0: (emit bool [T, 2], backlog float32 [T, 2]); one
+    program for every run of a length (the params an argument)."""
+    emit, backlog = _source_scan(state, params, round(seconds / params.cfg.dt))
     return np.asarray(emit), np.asarray(backlog)
 
 
 def test_defaults_draw_no_new_kind():
     p = make_params()
     seeds = jnp.arange(500, dtype=jnp.uint32)
-    kind = jax.vmap(lambda s: sc.episode_kind(s, p))(seeds)
+    kind = _kinds(seeds, p)
     assert not np.asarray(kind.startup).any() and not np.asarray(kind.use_rec).any()
     assert (np.asarray(kind.surge) == 0).all()
     assert (np.asarray(kind.window_s) == 1800).all()
@@ -47,7 +62,9 @@ def test_one_and_both_lane_stops_appear_at_their_rates():
     e = make_params().cfg.scenario_events
     p = make_params(stop_prob=0.25, both_stop_prob=0.5, stop_max_s=20.0)
     keys = jax.random.split(jax.random.PRNGKey(7), 400)
-    d = jax.jit(jax.vmap(sc.draw, in_axes=(0, None)))(keys, p)
+    # the 400 draws in two calls of DRAWS keys (each key's draw is its own)
+    parts = [_draws(keys[i : i + DRAWS], p) for i in range(0, len(keys), DRAWS)]
+    d = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
     start = np.asarray(d.stop_start)[:, :, e:]
     end = np.asarray(d.stop_end)[:, :, e:]
     on = start < 2**29
@@ -106,13 +123,14 @@ def test_a_stop_is_caught_up_at_the_surge_rate_until_the_backlog_clears(surge):
 
 
 def _startup_params(**over):
-    return make_params(startup_prob=1.0, ramp_lo_s=40.0, ramp_hi_s=40.0, **over)
+    return make_params(LINE, startup_prob=1.0, ramp_lo_s=40.0, ramp_hi_s=40.0, **over)
 
 
 def test_start_up_starts_empty_and_ramps_from_zero():
     p = _startup_params(**QUIET)
     for seed in range(4):
-        state = jax.jit(env.reset)(jax.random.PRNGKey(seed), p)
+        # helpers.run of no step: the reset (of the first half of the key's split)
+        state = run(p, jax.random.PRNGKey(seed), "constant", 0)
         kind = sc.episode_kind(state.inflow.seed, p)
         assert bool(kind.startup)
         assert int(jnp.sum(pr.count(state.products) + rbt.count(state.robots))) == 0
@@ -139,7 +157,7 @@ def test_start_up_starts_empty_and_ramps_from_zero():
 
 def test_start_ups_appear_at_their_rate():
     p = make_params(startup_prob=0.3)
-    kind = jax.vmap(lambda s: sc.episode_kind(s, p))(jnp.arange(4000, dtype=jnp.uint32))
+    kind = _kinds(jnp.arange(4000, dtype=jnp.uint32), p)
     startup = np.asarray(kind.startup)
     assert startup.mean() == pytest.approx(0.3, abs=0.03)
     ramp = np.asarray(kind.ramp_s)[startup]
@@ -150,6 +168,7 @@ def test_start_ups_appear_at_their_rate():
 @pytest.mark.parametrize("startup", [0.0, 1.0])
 def test_conservation_holds_with_stops_surges_and_start_ups(startup):
     p = make_params(
+        LINE,
         stop_prob=0.5,
         both_stop_prob=0.5,
         stop_max_s=20.0,
@@ -158,21 +177,8 @@ def test_conservation_holds_with_stops_surges_and_start_ups(startup):
         startup_prob=startup,
         episode_s=300.0,
     )
-
-    @jax.jit
-    def go(key):
-        s = env.reset(key, p)
-
-        def body(s, _):
-            a = env.action_of_speed(jnp.float32(0.142), p)
-            s, *_ = env.step(s, a, p)
-            return s, None
-
-        s, _ = jax.lax.scan(body, s, None, length=300)
-        return s
-
-    for seed in range(2):
-        final = go(jax.random.PRNGKey(seed))
+    for seed in range(2):  # 300 steps at a constant 0.142 m/s
+        final = run(p, jax.random.PRNGKey(seed), "constant", 300, 0.142)
         prod, boxes = env.balance(final)
         assert (np.asarray(prod) == 0).all() and (np.asarray(boxes) == 0).all()
         assert (np.asarray(env.infeed_balance(final)) == 0).all()
