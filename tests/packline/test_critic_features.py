@@ -9,9 +9,12 @@ import pytest
 from packline import critic_features as pv
 from packline import env
 from packline.config import EnvConfig
-from tests.packline.helpers import trace_params
+from tests.packline.helpers import TRACE_CAPACITY, trace_params
 
-CFG = EnvConfig(warmup_s=20.0, history=5)
+# trace_params' capacity: the random line's params have the trace line's shapes, so both
+# reset in one compiled program (a random line never reads the padded trace: its state
+# is bit for bit the one of the default capacity).
+CFG = EnvConfig(warmup_s=20.0, history=5, trace_capacity=TRACE_CAPACITY)
 
 
 @pytest.fixture(scope="module")
