@@ -85,22 +85,28 @@ def test_each_controller_under_jit_equals_its_eager_run(line):
         out = [float(j(state, p)) for j in jitted]
         assert out == pytest.approx([float(a(state, p)) for a in acts], abs=1e-6)
         state, *_ = step(state, out[0], p)
-    first = float(_mpc_actions(p)[0])  # the MPC in its jitted run, and eagerly
+    first = float(_mpc_actions(p, 1)[0])  # the MPC in its jitted run, and eagerly
     assert first == pytest.approx(float(mpc.mpc(SMALL_MPC)(line[1], p)), abs=1e-6)
 
 
+MPC_STEPS = 120
+
+
 @jax.jit
-def _mpc_actions(p):
-    """The small MPC's first 120 commands from a reset (one compiled program for all)."""
+def _mpc_actions(p, n):
+    """The small MPC's first ``n`` (at most ``MPC_STEPS``) commands from a reset, zeros
+    after them: one compiled program for all (``n`` is an argument, so a test that needs
+    the first command alone runs one step of it, not ``MPC_STEPS``)."""
     act = mpc.mpc(SMALL_MPC)
     state = env.reset(jax.random.PRNGKey(0), p)
 
-    def body(s, _):
+    def body(k, carry):
+        s, out = carry
         a = act(s, p)
         s, *_ = env.step(s, a, p)
-        return s, a
+        return s, out.at[k].set(a)
 
-    return jax.lax.scan(body, state, None, length=120)[1]
+    return jax.lax.fori_loop(0, n, body, (state, jnp.zeros((MPC_STEPS,), jnp.float32)))[1]
 
 
 def test_mpc_commands_do_not_depend_on_the_trace_beyond_the_counter():
@@ -111,8 +117,8 @@ def test_mpc_commands_do_not_depend_on_the_trace_beyond_the_counter():
     times, lanes = synthetic_trace([(200.0, 127.5)], 150.0, seed=4)
     k, seen = 90, 98.0
     stop = (lanes == 1) & (times >= seen)
-    a = np.asarray(_mpc_actions(trace_params(times, lanes, CFG)))
-    b = np.asarray(_mpc_actions(trace_params(times[~stop], lanes[~stop], CFG)))
+    a = np.asarray(_mpc_actions(trace_params(times, lanes, CFG), MPC_STEPS))
+    b = np.asarray(_mpc_actions(trace_params(times[~stop], lanes[~stop], CFG), MPC_STEPS))
     np.testing.assert_array_equal(a[: k + 1], b[: k + 1])
     assert np.any(a[k + 1 :] != b[k + 1 :])
 
