@@ -86,7 +86,9 @@ def test_fresh_scenario_at_truncation(line, params, single):
     def wstep(s, a):
         return wrapped.step(s, a)
 
-    take = jax.jit(lambda tree, i: jax.tree.map(lambda x: x[i], tree))
+    def take(tree, i):  # line i, indexed on the host: no program to compile per tree
+        return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[i]), tree)
+
     first = state.pipeline_state
     actions = jnp.array([[0.1], [-0.3]], jnp.float32)
     for k in range(1, EPISODE_STEPS + 2):
