@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from packline import env, gates, products, robots, scenarios, scheduler
+from packline.config import EnvConfig
+from tests.packline.helpers import TRACE_CAPACITY, run
 
 GATED = (robots, scheduler, products, scenarios)  # every module that skips through when_any
 
@@ -29,7 +31,8 @@ def test_when_any_decides_per_line_alone_and_per_batch_under_vmap():
 
 def _roll(n: int):
     """A new jitted ``roll(params, key)`` (a new function: traced afresh): one line
-    from a reset, ``n`` steps of random actions, the final state."""
+    from a reset, ``n`` steps of random actions (``helpers.run``'s ``"random"`` kind's
+    draws), the final state."""
 
     def roll(params, key):
         k_reset, k_act = jax.random.split(key)
@@ -48,9 +51,12 @@ def test_every_skip_gives_the_bits_of_running_the_stage(monkeypatch):
     stage run on every tick: places, picks, re-plans, plan attempts, inserts and the
     inflow's gap draws. Cycle jitter and stops make invalidated places, re-plans and
     bounced picks happen, so every idle branch stands in for its stage somewhere."""
-    params = env.make_params(cycle_cv=0.08, stop_prob=0.5)
+    # The gated line is helpers.run's (traced here before the gates are replaced): at
+    # TRACE_CAPACITY its program is the one test_scenarios and test_stops_startups
+    # compile for their randomised lines (which never read the padded trace).
+    params = env.make_params(EnvConfig(trace_capacity=TRACE_CAPACITY), cycle_cv=0.08, stop_prob=0.5)
     key, n = jax.random.PRNGKey(5), 120
-    gated = _roll(n)(params, key)
+    gated = run(params, key, "random", n)
 
     def always(active, fn, idle, *operands, max_batch=None):
         return fn(*operands)
