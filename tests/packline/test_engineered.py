@@ -84,7 +84,9 @@ def test_each_controller_under_jit_equals_its_eager_run(line):
     for _ in range(4):
         out = [float(j(state, p)) for j in jitted]
         assert out == pytest.approx([float(a(state, p)) for a in acts], abs=1e-6)
-        state, *_ = step(state, out[0], p)
+        # A float32 array, not a Python float (a weak type: another program): the step
+        # of test_controllers' and test_critic_features' lines, bit for bit.
+        state, *_ = step(state, jnp.float32(out[0]), p)
     first = float(_mpc_actions(p, 1)[0])  # the MPC in its jitted run, and eagerly
     assert first == pytest.approx(float(mpc.mpc(SMALL_MPC)(line[1], p)), abs=1e-6)
 
