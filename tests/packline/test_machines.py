@@ -19,12 +19,14 @@ from packline import robots as rbt
 from packline.config import EnvConfig, machine_config
 from packline.machine import load_machine
 from packline.timing import ticks
-from tests.packline.helpers import per_tick
 
 MACHINES = ["tray", "wide", "tall"]
-SHORT = EnvConfig(warmup_s=10.0, history=5)
-# One control step a tick (the state inspected after every tick), no planned delay.
-TICK = EnvConfig(control_s=0.05, max_delay_steps=24, warmup_s=30.0, history=2)
+# One control step a tick (the state inspected after every tick), no planned delay: the
+# line of every test below but the hand-built ones, so that the jit, vmap and
+# conservation tests share one reset and one step program per machine. The command
+# ring holds the 1-s control delay (20 ticks) and no more: the travel table's segments
+# (max_delay_steps + 4) set how long the step takes to compile.
+TICK = EnvConfig(control_s=0.05, max_delay_steps=20, warmup_s=30.0, history=2)
 
 
 @pytest.fixture(scope="module", params=MACHINES)
@@ -34,7 +36,7 @@ def name(request):
 
 @pytest.fixture(scope="module")
 def params(name):
-    return env.make_params(SHORT, machine=name)
+    return env.make_params(TICK, machine=name, gamma_s=1.0, delta_s=0.0)
 
 
 def test_shapes_follow_the_machine_file(name, params):
@@ -100,12 +102,22 @@ def test_vmap_equals_loop_and_the_observation_counts_each_lane(params, compiled)
     assert float(ff) == pytest.approx(float(env.clipped_action_of_speed(speed, params)), abs=1e-5)
 
 
-def test_conservation_every_tick_and_tag(name):
-    params = env.make_params(TICK, machine=name, gamma_s=1.0, delta_s=0.0)
+@jax.jit
+def _residuals(s):
+    """The conservation residuals (products, boxes, infeed: int32 [2]) and the counter of
+    detected products (int32 [2]) of a state, by tag."""
+    return (*env.balance(s), env.infeed_balance(s), s.counters.detected)
+
+
+def test_conservation_every_tick_and_tag(params, compiled):
+    reset_j, step_j = compiled  # the module's programs, a step per tick
     n = 1600  # 80 s of ticks, the belt's speed random from tick to tick
     actions = jax.random.uniform(jax.random.PRNGKey(5), (n,), minval=-1, maxval=1)
-    s, out = per_tick(jax.random.PRNGKey(3), params, actions)
-    p, b, infeed, detected = out["products"], out["boxes"], out["infeed"], out["detected"]
+    s, rows = reset_j(jax.random.PRNGKey(3), params), []
+    for a in np.asarray(actions):
+        s = step_j(s, jnp.float32(a), params)[0]
+        rows.append(_residuals(s))  # after every tick
+    p, b, infeed, detected = (np.stack(x) for x in zip(*jax.device_get(rows)))
     np.testing.assert_array_equal(np.asarray(p), 0)
     np.testing.assert_array_equal(np.asarray(b), 0)
     np.testing.assert_array_equal(np.asarray(infeed), 0)
