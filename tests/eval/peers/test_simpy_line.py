@@ -125,9 +125,16 @@ def test_cli_refuses_a_folder_without_run_logs(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("error: ")
 
 
+# The reference's runs after tests/eval/test_plots.py's warm-up: its baseline run of the
+# same 90-s head of scenario_1 is then the baseline's program here (a warm-up is static,
+# a seed is not), compiled once in a session (a persistent-cache hit for the second).
+WARMUP_S = "62"
+
+
 @pytest.fixture(scope="module")
 def short_logs(tmp_path_factory):
-    """eval.run --log for the baseline and counterff on the first 90 s of scenario_1."""
+    """eval.run --log for the baseline and counterff on the first 90 s of scenario_1,
+    after a warm-up of WARMUP_S."""
     root = tmp_path_factory.mktemp("simpy")
     lines = (VALIDATION / "scenario_1.csv").read_text().splitlines()
     keep = [ln for ln in lines[1:] if float(ln.split(",")[0]) < 90.0]
@@ -135,7 +142,7 @@ def short_logs(tmp_path_factory):
     trace.write_text("\n".join([lines[0], *keep]) + "\n")
     for ctrl in ("baseline", "counterff"):
         argv = ["--controller", ctrl, "--trace", str(trace), "--log", str(root / ctrl)]
-        assert er.main([*argv, "--no-progress", "--repeats", "0"]) == 0
+        assert er.main([*argv, "--warmup", WARMUP_S, "--no-progress", "--repeats", "0"]) == 0
     return root
 
 
