@@ -11,8 +11,10 @@ with committed speeds is exact.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
+from packline.batching import batched_like
 from packline.config import EnvParams
 
 
@@ -42,24 +44,21 @@ def travel_table(x0, v0, commands, params: EnvParams):
     cfg = params.cfg
     n_ticks = cfg.ticks_per_step
     seg_s = jnp.float32(cfg.control_s)
-    starts, speeds, taus, sgns, ends = [], [], [], [], []
-    x, v = x0, v0
-    for j in range(commands.shape[0]):  # sequential sums: identical bits every step
-        tau, sgn, v_end, full = _segment(v, commands[j], params.a_drive, seg_s)
-        starts.append(x)
-        speeds.append(v)
-        taus.append(tau)
-        sgns.append(sgn)
-        ends.append(v_end)
-        x = x + full
-        v = v_end
-    x_s, v_s, tau, sgn, v_e = (jnp.stack(a)[:, None] for a in (starts, speeds, taus, sgns, ends))
+
+    def segment(carry, command):  # sequential sums, in order: identical bits every step
+        x, v = carry
+        tau, sgn, v_end, full = _segment(v, command, params.a_drive, seg_s)
+        return (x + full, v_end), (x, v, tau, sgn, v_end)
+
+    start = batched_like((x0, v0), (x0, v0, commands, params.a_drive))  # one trace under vmap
+    (x, _), rows = jax.lax.scan(segment, start, commands)
+    x_s, v_s, tau, sgn, v_e = (r[:, None] for r in rows)
     s = jnp.arange(n_ticks, dtype=jnp.float32)[None, :] * jnp.float32(cfg.dt)
     s1 = jnp.minimum(s, tau)
     inner = v_s * s1 + 0.5 * sgn * params.a_drive * s1 * s1 + v_e * (s - s1)
     table = (x_s + inner).reshape(-1)
     table = jnp.concatenate([table, x[None]])
-    return table, ends[0]
+    return table, v_e[0, 0]
 
 
 def travel_at(table: jnp.ndarray, offset) -> jnp.ndarray:
