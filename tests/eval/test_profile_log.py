@@ -1,6 +1,7 @@
 """The run log (eval.run --log) and the open-loop replay of its profile (profile:FILE).
 
-A profile with the planned delay (delta 8) replays exactly too: tests/eval/test_bound.py.
+A profile with the planned delay (delta 8) replays exactly too: the bound's profile in
+tests/eval/test_profile_search.py.
 """
 
 import csv
