@@ -33,6 +33,7 @@ speed, with the same bits).
 from __future__ import annotations
 
 import os
+import re
 import sys
 from collections.abc import MutableMapping
 
@@ -44,6 +45,7 @@ __all__ = [
     "add_host_devices",
     "apply",
     "backend_started",
+    "unhoisted_loops",
 ]
 
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
@@ -111,3 +113,17 @@ def add_host_devices(n: int, environ: MutableMapping[str, str] | None = None) ->
         return False
     environ["XLA_FLAGS"] = f"{flags} --{DEVICE_COUNT_OPTION}={n}".strip()
     return True
+
+
+def unhoisted_loops(hlo_text: str) -> list[str]:
+    """The op names of the ``while`` loops a compiled program leaves to the thunk runtime.
+
+    Args:
+        hlo_text: a compiled program's optimized HLO (``jit(f).lower(...).compile().as_text()``).
+
+    Returns:
+        One op name per loop not hoisted: a hoisted loop is the root of the computation
+        its ``xla_cpu_small_call`` calls, so every ``while`` that is not a root is left.
+    """
+    lines = [ln for ln in hlo_text.split("\n") if " while(" in ln and "ROOT" not in ln]
+    return [re.search(r'op_name="([^"]+)"', ln).group(1) for ln in lines]

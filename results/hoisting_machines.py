@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 
 import jax
@@ -25,13 +24,6 @@ from packline import machine as mc
 from packline import trace_scenario as ts
 from packline import traces as tr
 from packline import xla_options as xo
-
-
-def unhoisted_loops(text: str) -> list[str]:
-    """op_names of the ``while`` loops left to the runtime (a hoisted loop is the root of
-    the computation its ``xla_cpu_small_call`` calls); as tests/packline/test_xla_options."""
-    lines = [ln for ln in text.split("\n") if " while(" in ln and "ROOT" not in ln]
-    return [re.search(r'op_name="([^"]+)"', ln).group(1) for ln in lines]
 
 
 def compiled_replay(machine: str, controller: str = "baseline") -> str:
@@ -56,7 +48,7 @@ def main(argv=None) -> int:
     print(f"{xo.FLAG} in XLA_FLAGS: {xo.FLAG in flags}")
     for m in args.machines:
         text = compiled_replay(m)
-        left = unhoisted_loops(text)
+        left = xo.unhoisted_loops(text)
         hoisted = text.count('xla_cpu_small_call="true"')
         size = len(text.splitlines())
         print(f"{m}: {hoisted} hoisted loops; left to the runtime: {left}; HLO {size:,} lines")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 import sys
 
@@ -56,13 +55,6 @@ def test_importing_packline_sets_the_flag_before_jax_starts():
     assert out.stdout.strip() == xo.FLAG
 
 
-def _unhoisted_loops(text: str) -> list[str]:
-    """op_names of the ``while`` loops XLA left to the thunk runtime (not a small call's
-    root: a hoisted loop is the root of the computation its ``xla_cpu_small_call`` calls)."""
-    lines = [ln for ln in text.split("\n") if " while(" in ln and "ROOT" not in ln]
-    return [re.search(r'op_name="([^"]+)"', ln).group(1) for ln in lines]
-
-
 _COMPILE_RL_REPLAY = """
 import os, sys
 import jax
@@ -103,7 +95,7 @@ def test_one_line_compiles_its_ticks_as_one_kernel_and_keeps_the_policy_out(tmp_
     )
     text = out.read_text()
     assert "scatter(" not in text  # a scatter keeps its loop from being hoisted
-    assert _unhoisted_loops(text) == ["jit(run)/while"]
+    assert xo.unhoisted_loops(text) == ["jit(run)/while"]
     assert text.count('xla_cpu_small_call="true"') >= 4
 
 
