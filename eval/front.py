@@ -213,15 +213,17 @@ def report(rows: list[dict], title: str) -> tuple[str, list[dict]]:
     """
     policies = [r for r in rows if r["family"] == "rl"]
     doms = [dominates(r, policies[0]) for r in rows if policies and r is not policies[0]]
-    lines = [format_front(rows, title)]
-    for d in doms:
-        lo, hi = d["lost_saved_95"]
-        lines.append(
-            f"{d['controller']} against {d['against']}: {d['lost_saved']} fewer lost "
-            f"(95 % [{lo:g}, {hi:g}]), no more unfilled: {d['no_more_unfilled']}, mean|a| "
-            f"within 5 %: {d['accel_within_5pct']}: {'DOMINATES' if d['dominates'] else 'no'}"
-        )
-    return "\n".join(lines), doms
+    return "\n".join([format_front(rows, title)] + [format_dominance(d) for d in doms]), doms
+
+
+def format_dominance(d: dict) -> str:
+    """One line of :func:`dominates`' verdict: the saving, its interval, each condition."""
+    lo, hi = d["lost_saved_95"]
+    return (
+        f"{d['controller']} against {d['against']}: {d['lost_saved']} fewer lost "
+        f"(95 % [{lo:g}, {hi:g}]), no more unfilled: {d['no_more_unfilled']}, mean|a| "
+        f"within 5 %: {d['accel_within_5pct']}: {'DOMINATES' if d['dominates'] else 'no'}"
+    )
 
 
 def write_json(path: Path, rows: list[dict], doms: list[dict], title: str) -> None:

@@ -24,18 +24,11 @@ ENGINEERED = ("counterff:lp", "counterff:fb", "counterff", "mpc")
 
 
 def against_each_policy(rows: list[dict]) -> list[str]:
-    """A line per (policy, engineered preset): the saving, its interval, the verdict."""
+    """A line per (policy, engineered preset): :func:`eval.front.format_dominance`."""
     lines = []
     for p in [r for r in rows if r["family"] == "rl"]:
         for a in [r for r in rows if r["family"] in ENGINEERED]:
-            d = front.dominates(a, p)
-            lo, hi = d["lost_saved_95"]
-            lines.append(
-                f"  {a['controller']:>13} against {p['controller']}: {d['lost_saved']} fewer "
-                f"lost (95 % [{lo:g}, {hi:g}]), no more unfilled: {d['no_more_unfilled']}, "
-                f"mean|a| within 5 %: {d['accel_within_5pct']}: "
-                f"{'DOMINATES' if d['dominates'] else 'no'}"
-            )
+            lines.append("  " + front.format_dominance(front.dominates(a, p)))
     return lines
 
 
