@@ -327,8 +327,9 @@ LINE_COUNTS = ("1", "64", "1024", "4096")
 ONE_AT_A_TIME_COUNTS = ("1024", "4096")
 # brax's training steps in the paired timing (one epoch each; the first compiles).
 PAIRED_UPDATES = 10
-# The batched tick's hand-counted limit on 2 cores (results/tick_limit.md).
-TICK_LIMIT_SIM_S_PER_S = 117_000.0
+# The tick limit on 2 cores, recounted with the stage gates (results/tick_limit.md, "The limit
+# recounted with the stage gates", 2026-12-24; results/tick_limit_count.py): 174-210 k.
+TICK_LIMIT_SIM_S_PER_S = 204_000.0
 # (name, what it is, ">=" or "<=", target); issues 25, 26 and 38's targets.
 TARGETS = (
     ("sim_s_per_wall_s_1024", "simulated s per wall s at >= 1024 lines", ">=", 60_000.0),
