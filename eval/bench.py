@@ -610,7 +610,7 @@ def format_table(r: dict) -> str:
         label = "ms OPC UA lockstep round trip (median / p99)"
         lines.append(f"{label:<52} {trip['median']:.2f} / {trip['p99']:.2f}")
     lines.append(
-        f"fraction of the hand-counted tick limit ({TICK_LIMIT_SIM_S_PER_S:,.0f} sim s/s): "
+        f"fraction of the recounted tick limit ({TICK_LIMIT_SIM_S_PER_S:,.0f} sim s/s): "
         f"{r['fraction_of_tick_limit']:.0%}"
     )
     lines.append("targets:")
