@@ -2,12 +2,15 @@
 
 The suite's CPU time is XLA's: about 70 % of it compiles programs (most of them a
 line's ticks), and tracing and lowering take another 20 % (``results/suite_times.md``).
-Two options cut the compiling by about a quarter on a 2-core machine, and neither
+These options cut the compiling by about a third on a 2-core machine, and none
 changes a bit the golden files hold (``tests/test_golden.py`` runs under them):
 
 * ``--xla_llvm_disable_expensive_passes=true``: LLVM's vectorisers and other costly
   loop passes are skipped. Kernels may run slower; they compute the same values
   (no fast-math, no reassociation).
+* ``--xla_cpu_use_fusion_emitters=false``: fused kernels are emitted by XLA's
+  elemental LLVM IR emitters, not by its MLIR fusion emitters, whose pipeline is
+  slower to compile; the same operations in the same order.
 * ``PACKLINE_XLA_OPTIONS=off``: one line's loops are not hoisted into single kernels
   (:mod:`packline.xla_options`), so they run on the thunk runtime, which gives the
   same bits (the module's docstring and its tests) at a tenth of the speed, and
@@ -26,7 +29,7 @@ import os
 from collections.abc import Mapping, MutableMapping
 
 SWITCH = "PACKLINE_TEST_FAST_COMPILE"
-LLVM_FLAG = "--xla_llvm_disable_expensive_passes=true"
+FAST_FLAGS = "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 # packline.xla_options.OFF_VARIABLE, not imported: importing packline sets its flag.
 HOIST_VARIABLE = "PACKLINE_XLA_OPTIONS"
 _ORIGINAL = "_PACKLINE_TEST_ORIGINAL_ENV"  # what the run started with, for shipped_environ
@@ -48,7 +51,7 @@ def enable(environ: MutableMapping[str, str] | None = None) -> bool:
         keep = {k: environ.get(k) for k in ("XLA_FLAGS", HOIST_VARIABLE)}
         environ[_ORIGINAL] = json.dumps(keep)
         flags = environ.get("XLA_FLAGS", "")
-        environ["XLA_FLAGS"] = f"{flags} {LLVM_FLAG}".strip()
+        environ["XLA_FLAGS"] = f"{flags} {FAST_FLAGS}".strip()
         environ[HOIST_VARIABLE] = "off"
     return True
 

@@ -104,18 +104,18 @@ def test_the_suite_compiles_without_hoisting_and_its_subprocesses_can_ship():
     shipped_environ gives back what the run started with."""
     if os.environ.get(compile_flags.SWITCH, "").lower() == "off":
         pytest.skip("the suite runs at the shipped options")
-    assert compile_flags.LLVM_FLAG in os.environ["XLA_FLAGS"]
+    assert compile_flags.FAST_FLAGS in os.environ["XLA_FLAGS"]
     assert xo.SMALL_LOOP_OPTION not in os.environ["XLA_FLAGS"]
     shipped = compile_flags.shipped_environ()
-    assert compile_flags.LLVM_FLAG not in shipped.get("XLA_FLAGS", "")
+    assert compile_flags.FAST_FLAGS not in shipped.get("XLA_FLAGS", "")
 
 
 def test_shipped_environ_restores_what_was_there():
     env = {"XLA_FLAGS": "--xla_dump_to=/tmp/d", "PATH": "/bin"}
     assert compile_flags.enable(env)
-    assert env["XLA_FLAGS"] == f"--xla_dump_to=/tmp/d {compile_flags.LLVM_FLAG}"
+    assert env["XLA_FLAGS"] == f"--xla_dump_to=/tmp/d {compile_flags.FAST_FLAGS}"
     assert env[xo.OFF_VARIABLE] == "off"
-    assert compile_flags.enable(env) and env["XLA_FLAGS"].count(compile_flags.LLVM_FLAG) == 1
+    assert compile_flags.enable(env) and env["XLA_FLAGS"].count(compile_flags.FAST_FLAGS) == 1
     back = compile_flags.shipped_environ(env)
     assert back == {"XLA_FLAGS": "--xla_dump_to=/tmp/d", "PATH": "/bin"}
     off = {compile_flags.SWITCH: "off"}
