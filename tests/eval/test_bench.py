@@ -80,7 +80,7 @@ def test_table_has_every_peer_ratio_and_target():
     assert met["deploy_numpy_action_us"] is True and met["deploy_round_trip_median_ms"] is False
     assert met["deploy_round_trip_p99_ms"] is True
     text = bench.format_table(r)
-    assert "60,000" in text and "NOT met" in text and "fraction of the hand-counted" in text
+    assert "60,000" in text and "NOT met" in text and "fraction of the recounted tick limit" in text
     assert "SB3" in text and "not run" in text and "compilation, apart: lines 1 3.0 s" in text
     assert "40.0 / 90.0" in text and "6.00 / 12.00" in text
 
