@@ -60,6 +60,42 @@ if _DIR is not None:
         jax.config.update(_name, _value)
 
 
+# The files that take longest, slowest first (wall seconds on 2 cores in the profile of
+# results/suite_profile_3691889.jsonl). With `--dist loadfile --no-loadscope-reorder`
+# (pyproject.toml) xdist hands the files to its two workers in collection order, the next
+# one to whichever worker is free: starting with the longest evens the workers' ends
+# (in that profile one worker ended 100 s after the other, with tests/train's longest
+# file collected last). Only the order changes; every file not named keeps its place,
+# after these. A stale list costs balance, never a result.
+SLOWEST_FIRST = (
+    "tests/eval/test_bench.py",
+    "tests/packline/test_env.py",
+    "tests/packline/deploy/test_opcua.py",
+    "tests/packline/test_machines.py",
+    "tests/test_golden.py",
+    "tests/train/test_train_packline.py",
+    "tests/eval/test_sweeps.py",
+    "tests/train/test_recordings.py",
+    "tests/eval/peers/test_simpy_line.py",
+    "tests/packline/deploy/test_runtime.py",
+    "tests/packline/test_machines_calibration.py",
+    "tests/eval/peers/test_brax_ppo.py",
+    "tests/train/test_train_ppo.py",
+    "tests/eval/test_profile_search.py",
+    "tests/packline/test_conservation.py",
+    "tests/eval/test_replay.py",
+    "tests/packline/test_scenarios.py",
+    "tests/test_repo.py",
+    "tests/eval/test_run_cli.py",
+    "tests/train/test_distributed.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: i for i, path in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
+
+
 def pytest_unconfigure(config):
     if not hasattr(config, "workerinput") and os.environ.get(_MADE) == _DIR and _DIR:
         shutil.rmtree(_DIR, ignore_errors=True)

@@ -118,3 +118,13 @@ def test_every_docs_link_resolves():
             if "://" in target:
                 continue
             assert (page.parent / target).exists(), f"{page.name}: {target}"
+
+
+def test_the_slowest_first_order_names_existing_test_files():
+    """tests/conftest.py's scheduling order names files that exist (a renamed file would
+    silently lose its place at the front)."""
+    from tests import conftest
+
+    assert len(set(conftest.SLOWEST_FIRST)) == len(conftest.SLOWEST_FIRST)
+    for path in conftest.SLOWEST_FIRST:
+        assert (ROOT / path).is_file(), path
