@@ -1,6 +1,7 @@
 """machine.md's four calibration checks ("What the simulator must show") on each machine.
 
-    python results/machines_calibration.py [--machine NAME ...] [--out results/machines_calibration.json]
+    python results/machines_calibration.py [--machine NAME ...]
+        [--out results/machines_calibration.json]
 
 Per machine, with its own numbers, from the program the calibration tests run
 (``tests/packline/calibration.py``, which lists the lines): (1) steady inflow at 0.998 x
