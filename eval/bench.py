@@ -104,6 +104,16 @@ def _median_wall(step, carry, repeats: int) -> tuple[float, float]:
     return median, max(first - median, 0.0)
 
 
+def bench_inputs(lines: int, steps: int, dt: float = 0.05, machine: str = "reference"):
+    """What :func:`benchmark` runs: the params, the lines' reset keys (uint32 [lines, 2],
+    split from ``PRNGKey(0)``) and their actions (float32 [lines, steps], uniform in
+    [-0.2, 0.1] from ``PRNGKey(1)``), on the default device."""
+    params = env.make_params(dt=dt, machine=machine)
+    keys = jax.random.split(jax.random.PRNGKey(0), lines)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (lines, steps), minval=-0.2, maxval=0.1)
+    return params, keys, actions
+
+
 def benchmark(
     lines: int,
     steps: int,
@@ -118,18 +128,13 @@ def benchmark(
     (one for one line); each device steps its block vmapped, or with
     ``one_at_a_time`` line after line (see :func:`_roll`).
     """
-    params = env.make_params(dt=dt, machine=machine)
+    params, keys, actions = bench_inputs(lines, steps, dt, machine)
     devices = jax.devices()
     use = max(k for k in range(1, len(devices) + 1) if lines % k == 0)
     mesh = Mesh(devices[:use], ("lines",))
-    keys = jax.device_put(
-        jax.random.split(jax.random.PRNGKey(0), lines), NamedSharding(mesh, P("lines"))
-    )
+    keys = jax.device_put(keys, NamedSharding(mesh, P("lines")))
     state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
-    actions = jax.device_put(
-        jax.random.uniform(jax.random.PRNGKey(1), (lines, steps), minval=-0.2, maxval=0.1),
-        NamedSharding(mesh, P("lines", None)),
-    )
+    actions = jax.device_put(actions, NamedSharding(mesh, P("lines", None)))
     roll = _roll(params, steps, mesh if one_at_a_time else None)
     wall, compile_s = _median_wall(lambda s: roll(s, actions)[0], state, repeats)
     sim_s = lines * steps * params.cfg.control_s

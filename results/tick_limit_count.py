@@ -136,11 +136,10 @@ def bench_lines(lines: int, steps: int, take: int | None = None):
     lines (the first ``take`` of them, on the default device, when given)."""
     import jax
 
+    from eval import bench
     from packline import env
 
-    params = env.make_params(dt=0.05)
-    keys = jax.random.split(jax.random.PRNGKey(0), lines)
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (lines, steps), minval=-0.2, maxval=0.1)
+    params, keys, actions = bench.bench_inputs(lines, steps)
     if take is not None:
         keys, actions = keys[:take], actions[:take]
     state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
@@ -305,14 +304,11 @@ def marginal(costs: dict, plan_attempts: int) -> dict:
     return out
 
 
-def _cpu_median(fn: Callable[[], object], rounds: int) -> float:
-    """Median CPU seconds (all threads of this process) of ``fn()`` over ``rounds``."""
-    times = []
-    for _ in range(rounds):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return statistics.median(times)
+def _cpu_s(fn: Callable[[], object]) -> float:
+    """CPU seconds (all threads of this process) of one ``fn()``."""
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
 
 
 def rates(rounds: int) -> dict:
@@ -351,9 +347,9 @@ def rates(rounds: int) -> dict:
     small_moved = 2 * 4 * small_n * small_passes
     ct, rt, st = [], [], []
     for _ in range(rounds):
-        ct.append(_cpu_median(lambda: chain(x).block_until_ready(), 1))
-        rt.append(_cpu_median(lambda: rewrite(y).block_until_ready(), 1))
-        st.append(_cpu_median(lambda: small(ys).block_until_ready(), 1))
+        ct.append(_cpu_s(lambda: chain(x).block_until_ready()))
+        rt.append(_cpu_s(lambda: rewrite(y).block_until_ready()))
+        st.append(_cpu_s(lambda: small(ys).block_until_ready()))
     return dict(
         chain_flops=flops,
         chain_ops_per_element=body_cost["flops"] * passes / (512 * 96),
