@@ -36,6 +36,8 @@ valid configuration: see :mod:`packline.infeed`).
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,8 +80,75 @@ class InflowState:
     infeed: ifd.Infeed  # products between the counter and the vision (ring, Q per lane)
 
 
-def _uniform(key, shape, lo, hi):
-    return jax.random.uniform(key, shape, jnp.float32, lo, hi)
+def _uniforms(keys, shapes, bounds) -> list[jnp.ndarray]:
+    """``jax.random.uniform(keys[i], shapes[i], float32, lo_i, hi_i)`` for every i, at once.
+
+    The bits of the separate calls in one Threefry program. XLA compiles each
+    Threefry call apart, and the draw's 28 calls (20 uniform draws, 4 splits, 3
+    fold-ins and the seed's bits; 6 now) were most of a reset's compile time. Under
+    jax's default ``jax_threefry_partitionable`` a draw's element is a function of
+    its key and its flat index only, so each call is the first elements of one flat
+    draw per key, reshaped (``tests/packline/test_scenarios.py`` checks the bits
+    against the separate calls).
+
+    Args:
+        keys: [K, 2] PRNG keys.
+        shapes: K shapes.
+        bounds: K pairs (lo, hi) of scalars.
+
+    Returns:
+        K float32 arrays, of ``shapes``.
+    """
+    size = max(math.prod(s) for s in shapes)
+    lo = jnp.stack([jnp.asarray(b[0], jnp.float32) for b in bounds])
+    hi = jnp.stack([jnp.asarray(b[1], jnp.float32) for b in bounds])
+    flat = jax.vmap(lambda k, a, b: jax.random.uniform(k, (size,), jnp.float32, a, b))(keys, lo, hi)
+    return [f[: math.prod(s)].reshape(s) for f, s in zip(flat, shapes, strict=True)]
+
+
+def _draws(key: jax.Array, params: EnvParams) -> dict[str, jnp.ndarray]:
+    """Every ``jax.random`` draw of an episode's scenario, by name.
+
+    Each is one call of ``jax.random.uniform`` (the seed: ``bits``) on the key it
+    always had: the 13 keys split from ``key``, the 3 from ``ks[11]``, the 5 from
+    ``fold_in(key, 11)`` (the interruptions) and the 2 from ``fold_in`` of that key
+    and 5 (the all-lane stoppages); the seed's key is ``fold_in(key, 7)``. The
+    uniform draws are drawn together (:func:`_uniforms`), as are the splits of a
+    level (a split's first keys are those of a shorter split).
+    """
+    sp, cfg = params.scenario, params.cfg
+    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
+    ks = jax.random.split(key, 13)
+    folds = jax.vmap(jax.random.fold_in, (None, 0))(key, jnp.array([11, 7], jnp.uint32))
+    k_both = jax.random.fold_in(folds[0], 5)
+    splits = jax.vmap(lambda k: jax.random.split(k, 5))(jnp.stack([ks[11], folds[0], k_both]))
+    k_stop, k, kb = splits[0, :3], splits[1], splits[2, :2]
+    draws = [  # name, key, shape, (lo, hi)
+        ("on", ks[0], (n, 3, e), (0, 1)),
+        ("drift_amp", ks[1], (n,), (0, sp.drift_amp)),
+        ("drift_period", ks[2], (n,), (300, 1200)),
+        ("osc_amp", ks[3], (n,), (0, sp.osc_amp)),
+        ("osc_period", ks[4], (n,), (20, 120)),
+        ("phase", ks[5], (n, 2, 1), (0, 2 * jnp.pi)),
+        ("step_at", ks[6], (n, 2), (0, horizon)),
+        ("step_size", ks[7], (n, 2), (-sp.step_amp, sp.step_amp)),
+        ("dip_at", ks[8], (n, e), (0, horizon)),
+        ("dip_len", ks[9], (n, e), (5, 30)),
+        ("dip_depth", ks[10], (n, e), (0.05, 1.0)),
+        ("base", k_stop[2], (n,), (sp.rate_lo, sp.rate_hi)),
+        ("spread", ks[12], (n,), (sp.cv_lo, sp.cv_hi)),
+        ("gap_start", k[0], (n, e), (0, horizon)),
+        ("gap_len", k[1], (n, e), (sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s))),
+        ("stop_start", k[2], (n, e), (0, horizon)),
+        ("stop_len", k[3], (n, e), (2.0, jnp.maximum(sp.stop_max_s, 2.0))),
+        ("stop_on", k[4], (n, e), (0, 1)),
+        ("both_on", kb[0], (e,), (0, 1)),
+        ("both_lag", kb[1], (e,), (-BOTH_LAG_S, BOTH_LAG_S)),
+    ]
+    names, keys, shapes, bounds = zip(*draws, strict=True)
+    out = dict(zip(names, _uniforms(jnp.stack(keys), shapes, bounds), strict=True))
+    out["seed"] = jax.random.bits(folds[1], (), jnp.uint32)
+    return out
 
 
 @struct.dataclass
@@ -163,39 +232,26 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
         A fresh :class:`InflowState` positioned at the start of the warm-up.
     """
     sp, cfg = params.scenario, params.cfg
-    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
-    ks = jax.random.split(key, 13)
-    on = jax.random.uniform(ks[0], (n, 3, e)) < sp.event_prob
-    on = on & ~sp.steady
+    n = cfg.n_lanes
+    u = _draws(key, params)
+    on = (u["on"] < sp.event_prob) & ~sp.steady
     wave = jnp.stack(
         [
-            jnp.stack(
-                [_uniform(ks[1], (n,), 0, sp.drift_amp), _uniform(ks[2], (n,), 300, 1200)], -1
-            ),
-            jnp.stack([_uniform(ks[3], (n,), 0, sp.osc_amp), _uniform(ks[4], (n,), 20, 120)], -1),
+            jnp.stack([u["drift_amp"], u["drift_period"]], -1),
+            jnp.stack([u["osc_amp"], u["osc_period"]], -1),
         ],
         1,
     )
-    wave = jnp.concatenate([wave, _uniform(ks[5], (n, 2, 1), 0, 2 * jnp.pi)], -1)
+    wave = jnp.concatenate([wave, u["phase"]], -1)
     wave = wave * jnp.where(sp.steady, jnp.array([0.0, 1.0, 1.0]), 1.0)
-    steps = jnp.stack(
-        [_uniform(ks[6], (n, 2), 0, horizon), _uniform(ks[7], (n, 2), -sp.step_amp, sp.step_amp)],
-        -1,
-    ) * jnp.where(sp.steady, jnp.array([1.0, 0.0]), 1.0)
-    dips = jnp.stack(
-        [
-            _uniform(ks[8], (n, e), 0, horizon),
-            _uniform(ks[9], (n, e), 5, 30),
-            _uniform(ks[10], (n, e), 0.05, 1.0) * sp.dip_depth * on[:, 0],
-        ],
-        -1,
-    )
-    k_stop = jax.random.split(ks[11], 3)
-    start, end, catchup = _interruptions(jax.random.fold_in(key, 11), on[:, 1], params)
-    base = _uniform(k_stop[2], (n,), sp.rate_lo, sp.rate_hi) / 60.0
-    spread = jax.random.uniform(ks[12], (n,), jnp.float32, sp.cv_lo, sp.cv_hi)
+    steps = jnp.stack([u["step_at"], u["step_size"]], -1)
+    steps = steps * jnp.where(sp.steady, jnp.array([1.0, 0.0]), 1.0)
+    dips = jnp.stack([u["dip_at"], u["dip_len"], u["dip_depth"] * sp.dip_depth * on[:, 0]], -1)
+    start, end, catchup = _interruptions(u, on[:, 1], params)
+    base = u["base"] / 60.0
+    spread = u["spread"]
     state = InflowState(
-        seed=jax.random.bits(jax.random.fold_in(key, 7), (), jnp.uint32),
+        seed=u["seed"],
         next_tick=jnp.full((n,), -BIG_TICK, jnp.int32),
         frac=jnp.zeros((n,), jnp.float32),
         count=jnp.zeros((n,), jnp.int32),
@@ -234,11 +290,11 @@ def draw(key: jax.Array, params: EnvParams) -> InflowState:
     )
 
 
-def _interruptions(key, gap_on, params: EnvParams):
+def _interruptions(u: dict[str, jnp.ndarray], gap_on, params: EnvParams):
     """Short gaps (no catch-up) and optional stoppages (caught up) of one episode.
 
     Args:
-        key: PRNG key of the interruptions.
+        u: the scenario's draws (:func:`_draws`).
         gap_on: bool [n_lanes, E] which gap slots are active (``event_prob``).
         params: machine parameters (``gap_min_s``, ``gap_max_s``, ``stop_prob``,
             ``stop_max_s``, ``both_stop_prob`` of ``params.scenario``).
@@ -248,26 +304,21 @@ def _interruptions(key, gap_on, params: EnvParams):
         [n_lanes, 2E], the gap slots first.
     """
     sp, cfg = params.scenario, params.cfg
-    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
-    k = jax.random.split(key, 5)
-    gap_start = _uniform(k[0], (n, e), 0, horizon)
-    gap_len = _uniform(k[1], (n, e), sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s))
+    e, n = cfg.scenario_events, cfg.n_lanes
     gap_on = gap_on & (sp.gap_max_s > 0)
-    stop_start = _uniform(k[2], (n, e), 0, horizon)
-    stop_len = _uniform(k[3], (n, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0))
-    stop_on = (jax.random.uniform(k[4], (n, e)) < sp.stop_prob) & (sp.stop_max_s > 0)
+    stop_start, stop_len = u["stop_start"], u["stop_len"]
+    stop_on = (u["stop_on"] < sp.stop_prob) & (sp.stop_max_s > 0)
     stop_on = stop_on & ~sp.steady
     # Every lane: the other lanes' slot j copies an active slot j of lane 0, up to
     # BOTH_LAG_S apart (one lag for all of them; on two lanes, lane 1's).
-    kb = jax.random.split(jax.random.fold_in(key, 5), 2)
-    both = (jax.random.uniform(kb[0], (e,)) < sp.both_stop_prob) & stop_on[0]
-    lag = _uniform(kb[1], (e,), -BOTH_LAG_S, BOTH_LAG_S)
+    both = (u["both_on"] < sp.both_stop_prob) & stop_on[0]
+    lag = u["both_lag"]
     stop_start = stop_start.at[1:].set(jnp.where(both, stop_start[0] + lag, stop_start[1:]))
     stop_len = stop_len.at[1:].set(jnp.where(both, stop_len[0], stop_len[1:]))
     stop_on = stop_on.at[1:].set(stop_on[1:] | both)
     on = jnp.concatenate([gap_on, stop_on], axis=1)
-    start = to_ticks(jnp.concatenate([gap_start, stop_start], axis=1), cfg.dt)
-    end = start + to_ticks(jnp.concatenate([gap_len, stop_len], axis=1), cfg.dt)
+    start = to_ticks(jnp.concatenate([u["gap_start"], stop_start], axis=1), cfg.dt)
+    end = start + to_ticks(jnp.concatenate([u["gap_len"], stop_len], axis=1), cfg.dt)
     catchup = jnp.concatenate([jnp.zeros((n, e), bool), jnp.ones((n, e), bool)], axis=1)
     return jnp.where(on, start, BIG_TICK), jnp.where(on, end, BIG_TICK), catchup
 

@@ -200,3 +200,54 @@ def test_event_and_stop_probabilities_set_how_often_lanes_pause_and_stop():
     for name in ("event_prob", "stop_prob"):
         with pytest.raises(ValueError, match=name):
             make_params(**{name: 1.5})
+
+
+def _separate_calls(key, params):
+    """The scenario's draws as separate ``jax.random`` calls on their keys (what
+    ``sc._draws`` computes at once), by name."""
+    sp, cfg = params.scenario, params.cfg
+    e, horizon, n = cfg.scenario_events, params.episode_s, cfg.n_lanes
+    u = lambda k, shape, lo=0.0, hi=1.0: jax.random.uniform(k, shape, jnp.float32, lo, hi)  # noqa: E731
+    ks = jax.random.split(key, 13)
+    k_stop = jax.random.split(ks[11], 3)
+    k_int = jax.random.fold_in(key, 11)
+    k = jax.random.split(k_int, 5)
+    kb = jax.random.split(jax.random.fold_in(k_int, 5), 2)
+    return {
+        "on": u(ks[0], (n, 3, e)),
+        "drift_amp": u(ks[1], (n,), 0, sp.drift_amp),
+        "drift_period": u(ks[2], (n,), 300, 1200),
+        "osc_amp": u(ks[3], (n,), 0, sp.osc_amp),
+        "osc_period": u(ks[4], (n,), 20, 120),
+        "phase": u(ks[5], (n, 2, 1), 0, 2 * jnp.pi),
+        "step_at": u(ks[6], (n, 2), 0, horizon),
+        "step_size": u(ks[7], (n, 2), -sp.step_amp, sp.step_amp),
+        "dip_at": u(ks[8], (n, e), 0, horizon),
+        "dip_len": u(ks[9], (n, e), 5, 30),
+        "dip_depth": u(ks[10], (n, e), 0.05, 1.0),
+        "base": u(k_stop[2], (n,), sp.rate_lo, sp.rate_hi),
+        "spread": u(ks[12], (n,), sp.cv_lo, sp.cv_hi),
+        "gap_start": u(k[0], (n, e), 0, horizon),
+        "gap_len": u(k[1], (n, e), sp.gap_min_s, jnp.maximum(sp.gap_max_s, sp.gap_min_s)),
+        "stop_start": u(k[2], (n, e), 0, horizon),
+        "stop_len": u(k[3], (n, e), 2.0, jnp.maximum(sp.stop_max_s, 2.0)),
+        "stop_on": u(k[4], (n, e)),
+        "both_on": u(kb[0], (e,)),
+        "both_lag": u(kb[1], (e,), -sc.BOTH_LAG_S, sc.BOTH_LAG_S),
+        "seed": jax.random.bits(jax.random.fold_in(key, 7), (), jnp.uint32),
+    }
+
+
+def test_the_draws_at_once_give_the_bits_of_separate_calls():
+    """``sc._draws`` draws in 6 Threefry calls what 28 separate calls drew: the same
+    bits on every key (three lanes, the stop set's options on; the reference's two
+    lanes: the golden files)."""
+    p = make_params(machine="wide")
+    p = p.replace(scenario=p.scenario.replace(stop_max_s=jnp.float32(30.0)))
+    both = jax.jit(lambda k: (sc._draws(k, p), _separate_calls(k, p)))
+    for key in jax.random.split(jax.random.PRNGKey(3), 4):
+        got, want = both(key)
+        assert got.keys() == want.keys()
+        for name in want:
+            assert got[name].shape == want[name].shape, name
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
