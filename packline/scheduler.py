@@ -11,10 +11,22 @@ robot with both gets the product.
 Each tick makes ``cfg.plan_attempts`` attempts, sequentially; each takes the
 eligible product tried longest ago (new products first, then the oldest), so a
 queue of waiting products is retried round-robin.
+
+The attempts are unrolled: one copy of :func:`attempt` each, which runs fastest
+wherever a line runs alone (one line, or lines one at a time). Set
+``PACKLINE_PLAN_LOOP=1`` (read when a tick is traced) to make them one rolled
+``fori_loop`` instead: the same bits, a tick compiled in about 70 % of the time
+(one copy instead of three), and one line run 20-60 % slower; vmapped lines run
+the same. The test suite compiles hundreds of ticks and uses it
+(``tests/compile_flags.py``); the golden replays run without it.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
+
+import jax
 import jax.numpy as jnp
 
 from packline import boxes as bx
@@ -27,6 +39,14 @@ from packline.gates import GATE_MAX_BATCH, when_any
 from packline.timing import Ticks
 
 _STREAM_JITTER = 100
+LOOP_VARIABLE = "PACKLINE_PLAN_LOOP"
+
+
+def attempts_as_loop(environ: Mapping[str, str] | None = None) -> bool:
+    """Whether ``PACKLINE_PLAN_LOOP`` in ``environ`` (``os.environ``) asks for the
+    planning attempts as one rolled loop ("1", "true", "on" or "yes")."""
+    environ = os.environ if environ is None else environ
+    return environ.get(LOOP_VARIABLE, "").lower() in ("1", "true", "on", "yes")
 
 
 def cycle_ticks(rb: rbt.Robots, r, seed, params: EnvParams, tk: Ticks) -> jnp.ndarray:
@@ -149,13 +169,20 @@ def _plan(pool, rb, boxes, table, offset, tick, seed, params: EnvParams, tk: Tic
       tick).
     """
 
-    booked = jnp.bool_(False)
-    for _ in range(params.cfg.plan_attempts):
+    def useful_attempt(_, carry):
+        pool, rb, boxes, booked = carry
         eligible = _eligible(pool, tick, tk)
         untried = jnp.any(eligible & (pool.last_try != tick))
         run = untried | (booked & jnp.any(eligible))
         tail = jnp.sum(rb.q_tail)
         args = (pool, rb, boxes, table, offset, tick, seed, params, tk)
         pool, rb, boxes = when_any(run, attempt, _unchanged, *args, max_batch=GATE_MAX_BATCH)
-        booked = booked | (jnp.sum(rb.q_tail) != tail)
-    return pool, rb, boxes
+        return pool, rb, boxes, booked | (jnp.sum(rb.q_tail) != tail)
+
+    carry = (pool, rb, boxes, jnp.bool_(False))
+    if attempts_as_loop():
+        carry = jax.lax.fori_loop(0, params.cfg.plan_attempts, useful_attempt, carry)
+    else:
+        for i in range(params.cfg.plan_attempts):
+            carry = useful_attempt(i, carry)
+    return carry[:3]

@@ -15,6 +15,9 @@ changes a bit the golden files hold (``tests/test_golden.py`` runs under them):
   (:mod:`packline.xla_options`), so they run on the thunk runtime, which gives the
   same bits (the module's docstring and its tests) at a tenth of the speed, and
   compile in about two thirds of the time.
+* ``PACKLINE_PLAN_LOOP=1``: the scheduler's planning attempts are one rolled loop
+  (:mod:`packline.scheduler`), not three unrolled copies: the same bits, a tick
+  compiled in about 70 % of the time, one line run slower.
 
 What a user runs is still checked at the shipped options: the golden replays
 (``tests/test_golden.py``) and the hoisting checks (``tests/packline/test_xla_options.py``)
@@ -32,6 +35,8 @@ SWITCH = "PACKLINE_TEST_FAST_COMPILE"
 FAST_FLAGS = "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 # packline.xla_options.OFF_VARIABLE, not imported: importing packline sets its flag.
 HOIST_VARIABLE = "PACKLINE_XLA_OPTIONS"
+# packline.scheduler.LOOP_VARIABLE, not imported for the same reason.
+PLAN_LOOP_VARIABLE = "PACKLINE_PLAN_LOOP"
 _ORIGINAL = "_PACKLINE_TEST_ORIGINAL_ENV"  # what the run started with, for shipped_environ
 
 
@@ -48,11 +53,12 @@ def enable(environ: MutableMapping[str, str] | None = None) -> bool:
     if environ.get(SWITCH, "").lower() == "off":
         return False
     if _ORIGINAL not in environ:
-        keep = {k: environ.get(k) for k in ("XLA_FLAGS", HOIST_VARIABLE)}
+        keep = {k: environ.get(k) for k in ("XLA_FLAGS", HOIST_VARIABLE, PLAN_LOOP_VARIABLE)}
         environ[_ORIGINAL] = json.dumps(keep)
         flags = environ.get("XLA_FLAGS", "")
         environ["XLA_FLAGS"] = f"{flags} {FAST_FLAGS}".strip()
         environ[HOIST_VARIABLE] = "off"
+        environ[PLAN_LOOP_VARIABLE] = "1"
     return True
 
 

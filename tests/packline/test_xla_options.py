@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from packline import scheduler
 from packline import xla_options as xo
 from tests import compile_flags
 
@@ -115,6 +116,8 @@ def test_shipped_environ_restores_what_was_there():
     assert compile_flags.enable(env)
     assert env["XLA_FLAGS"] == f"--xla_dump_to=/tmp/d {compile_flags.FAST_FLAGS}"
     assert env[xo.OFF_VARIABLE] == "off"
+    assert env[scheduler.LOOP_VARIABLE] == "1" and scheduler.attempts_as_loop(env)
+    assert not scheduler.attempts_as_loop({}) and not scheduler.attempts_as_loop({"X": "1"})
     assert compile_flags.enable(env) and env["XLA_FLAGS"].count(compile_flags.FAST_FLAGS) == 1
     back = compile_flags.shipped_environ(env)
     assert back == {"XLA_FLAGS": "--xla_dump_to=/tmp/d", "PATH": "/bin"}
