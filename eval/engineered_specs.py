@@ -44,7 +44,7 @@ PARAMETERS = {
 PRESETS = {
     "counterff:lp": {"tau": 3.0, "rate": 0.1, "window": 10.0},
     "counterff:fb": {"kp": 0.005, "ref": 56.0, "tau": 3.0, "rate": 0.0, "window": 10.0},
-    "mpc": {"candidates": 32.0, "horizon": 46.0, "spread": 0.02, "seg": 10.0},
+    "mpc": {"candidates": 32.0, "horizon": 46.0, "spread": 0.005, "seg": 5.0},
 }
 
 

@@ -2,6 +2,7 @@
 
 Usage:
     python results/tune_engineered.py [--kinds lp fb mpc] [--out results/tune_engineered]
+        [--mpc-seconds S]
 
 Tuned on the shipped validation set (``--suite validation``, box phase: the default
 60-s warm-up) and on a generator tuning set of the validation kind with its own seed
@@ -15,9 +16,12 @@ are traced inputs). The rule: among the points whose mean |a_B| over the tuning
 runs is at most the shipped policy's on the validation set (1.38e-3 m/s^2 over
 five box phases, ``results/phases_rl.txt``: the dominance rule allows 5 % above
 it), the fewest ``lost products + 5 x unfilled boxes`` (the reward's weights,
-mu_box = mu_partial = 5); ties go to the smaller mean |a_B|. The MPC is tuned on
-a subset (the first ``MPC_SECONDS`` of each validation trace: its decisions cost
-``candidates x horizon`` simulated steps).
+mu_box = mu_partial = 5); ties go to the smaller mean |a_B|. The MPC may be tuned
+on a subset (``--mpc-seconds S``: the first S seconds of each validation trace; its
+decisions cost ``candidates x horizon`` simulated steps). On the first 120 s every
+grid point lost nothing and let out no box (``results/tune_engineered_mpc_head120.txt``),
+so that subset ranks the points by |a_B| alone; the default, 0, tunes it on both whole
+sets as the others.
 
 Writes OUT_<kind>.json (every point's totals) and OUT_<kind>.txt (the table and the
 choice) for each controller.
@@ -45,7 +49,6 @@ from packline import trace_scenario as ts
 TUNING_SEED = 2026122301  # the generator tuning set (validation kind)
 UNSEEN_SEEDS = {"validation": 2026122302, "stoppages": 2026122303}  # judged; never tuned on
 POLICY_MEAN_ABS_ACCEL = 1.38e-3  # results/phases_rl.txt, all 35 runs
-MPC_SECONDS = 120.0
 GRIDS = {
     "lp": {"tau": [1.0, 2.0, 3.0, 5.0], "rate": [0.0, 0.1], "window": [4.0, 6.0, 8.0, 10.0]},
     "fb": {
@@ -53,7 +56,7 @@ GRIDS = {
         "ref": [52.0, 54.0, 56.0, 58.0, 60.0],
         "tau": [1.0, 3.0, 10.0],
     },
-    "mpc": {"spread": [0.01, 0.02], "seg": [5.0, 15.0]},
+    "mpc": {"spread": [0.005, 0.01, 0.02], "seg": [5.0, 10.0]},
 }
 METRICS = ("products_lost", "lost_partial_boxes", "lost_empty_boxes", "mean_abs_accel")
 METRICS = (*METRICS, "max_abs_accel")
@@ -70,10 +73,12 @@ def controller(kind: str, theta):
     return pm.mpc(cfg, spread=theta[0], seg_s=theta[1])
 
 
-def run_grid(kind: str, traces, opts) -> list[dict]:
-    """Every grid point of ``kind`` on every trace in one program; per-point totals."""
-    names = list(GRIDS[kind])
-    points = [dict(zip(names, v)) for v in itertools.product(*GRIDS[kind].values())]
+def run_grid(kind: str, traces, opts, grid: dict | None = None) -> list[dict]:
+    """Every point of ``grid`` (``GRIDS[kind]``) on every trace in one program; per-point
+    totals."""
+    grid = GRIDS[kind] if grid is None else grid
+    names = list(grid)
+    points = [dict(zip(names, v)) for v in itertools.product(*grid.values())]
     over = {"machine": "reference"}
     cfg, over, capacity = replay.replay_setup(traces, over, opts.dt, opts.warmup_s)
     lines = []
@@ -149,17 +154,43 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--kinds", nargs="+", default=["lp", "fb", "mpc"], choices=list(GRIDS))
     p.add_argument("--out", default="results/tune_engineered", help="OUT_<kind>.{json,txt}")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=V,V",
+        help="replace one parameter's values in the grid of each kind run (a grid's edge)",
+    )
+    p.add_argument(
+        "--mpc-seconds",
+        type=float,
+        default=0.0,
+        help="tune the MPC on the first S s of each validation trace (0: both whole sets)",
+    )
     args = p.parse_args(argv)
+    grids = {kind: dict(GRIDS[kind]) for kind in args.kinds}
+    for item in args.set:
+        name, _, values = item.partition("=")
+        for kind in args.kinds:
+            if name not in grids[kind]:
+                p.error(
+                    f"--set {item}: {kind} has no parameter {name!r} ({', '.join(grids[kind])})"
+                )
+            grids[kind][name] = [float(v) for v in values.split(",")]
     opts = replay.ReplayOptions()
     validation = replay.load_traces(None, "validation")
     with tempfile.TemporaryDirectory() as tmp:
         tuning = tuning_traces(Path(tmp))
         for kind in args.kinds:
-            if kind == "mpc":  # a subset: the head of each validation trace
-                rows = run_grid(kind, [replay.head(t, MPC_SECONDS) for t in validation], opts)
-                sets = f"validation, first {MPC_SECONDS:g} s of each trace"
+            if kind == "mpc" and args.mpc_seconds > 0:  # the head of each validation trace
+                heads = [replay.head(t, args.mpc_seconds) for t in validation]
+                rows = run_grid(kind, heads, opts, grids[kind])
+                sets = f"validation, first {args.mpc_seconds:g} s of each trace"
             else:
-                rows = merge(run_grid(kind, validation, opts), run_grid(kind, tuning, opts))
+                grid = grids[kind]
+                rows = merge(
+                    run_grid(kind, validation, opts, grid), run_grid(kind, tuning, opts, grid)
+                )
                 sets = f"validation + generator tuning set (seed {TUNING_SEED})"
             best = choose(rows)
             text = format_rows(kind, sets, rows, best)
