@@ -176,7 +176,10 @@ def main(argv=None) -> int:
                 p.error(
                     f"--set {item}: {kind} has no parameter {name!r} ({', '.join(grids[kind])})"
                 )
-            grids[kind][name] = [float(v) for v in values.split(",")]
+            try:
+                grids[kind][name] = [float(v) for v in values.split(",")]
+            except ValueError:
+                p.error(f"--set {item}: the values must be numbers, comma-separated")
     opts = replay.ReplayOptions()
     validation = replay.load_traces(None, "validation")
     with tempfile.TemporaryDirectory() as tmp:
