@@ -73,10 +73,9 @@ def controller(kind: str, theta):
     return pm.mpc(cfg, spread=theta[0], seg_s=theta[1])
 
 
-def run_grid(kind: str, traces, opts, grid: dict | None = None) -> list[dict]:
-    """Every point of ``grid`` (``GRIDS[kind]``) on every trace in one program; per-point
-    totals."""
-    grid = GRIDS[kind] if grid is None else grid
+def run_grid(kind: str, traces, opts, grid: dict) -> list[dict]:
+    """Every point of ``grid`` (``kind``'s parameter values) on every trace in one program;
+    per-point totals."""
     names = list(grid)
     points = [dict(zip(names, v)) for v in itertools.product(*grid.values())]
     over = {"machine": "reference"}
@@ -185,12 +184,12 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tuning = tuning_traces(Path(tmp))
         for kind in args.kinds:
+            grid = grids[kind]
             if kind == "mpc" and args.mpc_seconds > 0:  # the head of each validation trace
                 heads = [replay.head(t, args.mpc_seconds) for t in validation]
-                rows = run_grid(kind, heads, opts, grids[kind])
+                rows = run_grid(kind, heads, opts, grid)
                 sets = f"validation, first {args.mpc_seconds:g} s of each trace"
             else:
-                grid = grids[kind]
                 rows = merge(
                     run_grid(kind, validation, opts, grid), run_grid(kind, tuning, opts, grid)
                 )
