@@ -15,6 +15,7 @@ depend on their values). ``python -m eval.deploy_bench [POLICY] [N]`` prints the
 
 from __future__ import annotations
 
+import argparse
 import gc
 import json
 import statistics
@@ -111,10 +112,19 @@ def action_times_us(policy_path: str | Path = DEFAULT_POLICY, n_calls: int = 200
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m eval.deploy_bench [POLICY] [N_CALLS]``: prints the JSON."""
-    args = sys.argv[1:] if argv is None else argv
-    path = args[0] if args else DEFAULT_POLICY
-    n_calls = int(args[1]) if len(args) > 1 else 2000
-    print(json.dumps(action_times_us(path, n_calls), indent=2))
+    p = argparse.ArgumentParser(
+        prog="python -m eval.deploy_bench", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("policy", nargs="?", default=str(DEFAULT_POLICY), help="a policy file")
+    p.add_argument("n_calls", nargs="?", type=int, default=2000, help="timed calls per backend")
+    args = p.parse_args(argv)
+    if args.n_calls < 1:
+        p.error(f"N_CALLS must be >= 1, got {args.n_calls}")
+    try:
+        print(json.dumps(action_times_us(args.policy, args.n_calls), indent=2))
+    except ValueError as e:  # a missing or refused policy file: the runtime's message
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
