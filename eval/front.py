@@ -197,6 +197,7 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
     t = tab.table(cellText=cells, colLabels=labels, loc="center")
     t.auto_set_font_size(False)
     t.set_fontsize(7)
+    t.auto_set_column_width(list(range(len(labels))))  # a policy's path fits its cell
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -66,3 +66,15 @@ def test_front_of_each_family_is_its_non_dominated_points():
 def test_bad_options_exit_2(argv, needle, capsys):
     assert front.main([*argv, "--no-progress"]) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_plot_writes_a_png_with_a_long_policy_path(tmp_path):
+    rows = [
+        dict(_row("rl:runs/some_long_folder_name/policy.msgpack", [2, 3]), family="rl",
+             runs=2, all_met=2),
+        dict(_row("counterff:fb", [1, 1], unfilled=1, accel=0.8e-3), family="counterff:fb",
+             runs=2, all_met=1),
+    ]  # fmt: skip
+    path = front.plot_front(rows, "two controllers", tmp_path / "sub" / "front.png")
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
