@@ -30,7 +30,6 @@ choice) for each controller.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import subprocess
 import sys
@@ -40,7 +39,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from eval import replay
+from eval import replay, sweeps
 from packline import engineered as eg
 from packline import episode
 from packline import mpc as pm
@@ -77,7 +76,7 @@ def run_grid(kind: str, traces, opts, grid: dict) -> list[dict]:
     """Every point of ``grid`` (``kind``'s parameter values) on every trace in one program;
     per-point totals."""
     names = list(grid)
-    points = [dict(zip(names, v)) for v in itertools.product(*grid.values())]
+    points = sweeps.grid(list(grid.items()))
     over = {"machine": "reference"}
     cfg, over, capacity = replay.replay_setup(traces, over, opts.dt, opts.warmup_s)
     lines = []
