@@ -141,7 +141,10 @@ def format_front(rows: list[dict], title: str) -> str:
 
 
 def plot_front(rows: list[dict], title: str, path: Path) -> Path:
-    """Lost products against mean |a_B|, each family's front, the table beside (PNG)."""
+    """Lost products against mean |a_B|, each family's front, the table beside (PNG).
+
+    Each point carries its row's number in the table (names overlap where points crowd).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,6 +153,7 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
     fig, (ax, tab) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [3, 2]})
     families = list(dict.fromkeys(r["family"] for r in rows))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    number = {id(r): i + 1 for i, r in enumerate(rows)}  # each point's row of the table
     for i, fam in enumerate(families):
         mine = [r for r in rows if r["family"] == fam]
         c = colours[i % len(colours)]
@@ -160,6 +164,7 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
             "-",
             color=c,
             alpha=0.5,
+            label=fam,
         )
         for r in mine:
             x, y = 1000 * r["mean_abs_accel"], r["products_lost"]
@@ -168,15 +173,17 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
             if r["all_met"] < r["runs"]:
                 ax.scatter(x, y, facecolors="none", edgecolors="red", s=160, zorder=4)
             ax.annotate(
-                r["controller"], (x, y), fontsize=7, xytext=(4, 3), textcoords="offset points"
+                str(number[id(r)]), (x, y), fontsize=7, xytext=(5, 4), textcoords="offset points"
             )
+    ax.legend(fontsize=7, loc="upper left", title="family (line: its front)", title_fontsize=7)
     ax.set_xlabel("mean |a_B| over the runs, 1e-3 m/s^2")
     ax.set_ylabel(f"lost products, total over {rows[0]['runs']} runs")
     ax.set_title(title, fontsize=8)
     ax.text(
         0.99,
         0.01,
-        "square: unfilled boxes > 0\nred ring: a constraint failed in a run",
+        "number: the table's row\nsquare: unfilled boxes > 0\n"
+        "red ring: a constraint failed in a run",
         transform=ax.transAxes,
         ha="right",
         va="bottom",
@@ -185,6 +192,7 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
     tab.axis("off")
     cells = [
         [
+            number[id(r)],
             r["controller"],
             r["products_lost"],
             r["unfilled_boxes"],
@@ -193,7 +201,7 @@ def plot_front(rows: list[dict], title: str, path: Path) -> Path:
         ]
         for r in rows
     ]
-    labels = ["controller", "lost", "unfilled", "mean|a|e-3", "all met"]
+    labels = ["#", "controller", "lost", "unfilled", "mean|a|e-3", "all met"]
     t = tab.table(cellText=cells, colLabels=labels, loc="center")
     t.auto_set_font_size(False)
     t.set_fontsize(7)
