@@ -170,7 +170,7 @@ def round_trip_ms(n_steps: int = 200, policy: str | os.PathLike | None = None,
         trace = truncated_trace(tr.suite_trace_paths("validation")[0], n_steps + 5, base)
         creds = make_credentials(base / "creds")
         if line is None:
-            longest = max(int((trace.lanes == ln).sum()) for ln in (0, 1))
+            longest = int(np.bincount(trace.lanes).max())  # the busiest lane's products
             line = Line(MachineOptions(), ts.trace_capacity(longest))
         endpoint = f"opc.tcp://127.0.0.1:{free_port()}"
         cert = sec.make_certificate(creds.cert_dir, "plant", sec.APP_URI_PLANT, True)
