@@ -56,6 +56,26 @@ def _numpy_s() -> float:
     return time.perf_counter() - t0
 
 
+def cpu_model() -> str:
+    """The CPU's model name and its widest vector extension (the trainer's bits and every
+    timing depend on the host: the sessions have not all run on one)."""
+    model, flags = "unknown CPU", set()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                if model != "unknown CPU" and flags:
+                    break
+    except OSError:
+        pass
+    widest = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "none known")
+    return f"{model}, {widest}"
+
+
 WORKLOADS = {"compile": _compile_s, "python": _python_s, "numpy": _numpy_s}
 
 
@@ -76,10 +96,11 @@ def main(argv=None) -> int:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
     out = measure(args.repeats)
     stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-    print(f"{stamp}: " + ", ".join(f"{k} {v:.2f} s" for k, v in out.items()))
+    cpu = cpu_model()
+    print(f"{stamp} ({cpu}): " + ", ".join(f"{k} {v:.2f} s" for k, v in out.items()))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(dict(out, at=stamp, repeats=args.repeats), fh, indent=2)
+            json.dump(dict(out, at=stamp, repeats=args.repeats, cpu=cpu), fh, indent=2)
     return 0
 
 

@@ -6,7 +6,11 @@ must keep (or explain).
 Trains ``PPOConfig()`` (on ``--machine``) for 3 updates in memory and prints the first
 16 hex digits of the sha256 of every leaf of the TrainState
 (``train.distributed.fingerprint``). 6bad4bb32a16a07a on the reference, 2026-12-23,
-before and after machine files (issue 39).
+before and after machine files (issue 39), on the host of the sessions until then.
+The hash depends on the host's CPU as well as on the code: on an AMD EPYC host with
+AVX-512 (2026-12-24, seventh session; ``results/machine_speed.py`` names the CPU) the
+same commit gives 8c8bc0473d2a9110, and the default command trains another file than
+the shipped one, while every env golden test passes there. Compare hashes on one host.
 """
 
 import argparse
