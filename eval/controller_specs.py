@@ -100,6 +100,8 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
             "counterff", "counterff", lambda p: pc.counter_feed_forward(), None, {}
         )
     if kind == "rl":
+        if not arg and not shipped_policy_path(machine).is_file():
+            raise ValueError(f"no policy is shipped for machine {machine!r}: give rl:FILE")
         return _rl(Path(arg) if arg else shipped_policy_path(machine), "rl" if not arg else None)
     if kind == "oracle":
         return _oracle(arg)

@@ -62,6 +62,8 @@ def test_controller_specs():
             ec.parse(bad)
     with pytest.raises(ValueError, match="not found"):
         ec.parse("rl:/no/such/policy.msgpack")
+    with pytest.raises(ValueError, match="no policy is shipped for machine 'wide': give rl:FILE"):
+        ec.parse("rl", machine="wide")
     assert ec.parse("oracle").name == "oracle:8" and ec.parse("oracle:6").delta_s is None
     for bad in ("oracle:soon", "oracle:-1", "oracle:nan"):
         with pytest.raises(ValueError, match="oracle lead"):
