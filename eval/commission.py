@@ -269,17 +269,14 @@ def resolve(args) -> None:
         ValueError: a bad machine file, a machine without a shipped policy, or a policy
             whose layout is not the machine's (named with the difference).
     """
-    from eval.controller_specs import shipped_policy_path
+    from eval.controller_specs import require_shipped_policy
     from packline.deploy.runtime import PolicyRuntime
     from packline.machine import load_machine
 
     m = load_machine(args.machine)
     args.machine_name = m.name
     if args.policy is None:
-        path = shipped_policy_path(m.name)
-        if not path.is_file():
-            raise ValueError(f"no policy is shipped for machine {m.name!r}: give --policy")
-        args.policy = str(path)
+        args.policy = str(require_shipped_policy(m.name, "--policy"))
     PolicyRuntime.load(args.policy).check_layout(m.record())
 
 

@@ -64,6 +64,14 @@ def shipped_policy_path(machine: str = "reference") -> Path:
     return Path(str(resources.files("packline") / "data" / "policies" / name))
 
 
+def require_shipped_policy(machine: str, instead: str) -> Path:
+    """`shipped_policy_path`, refused with what to give `instead` where none is shipped."""
+    path = shipped_policy_path(machine)
+    if not path.is_file():
+        raise ValueError(f"no policy is shipped for machine {machine!r}: give {instead}")
+    return path
+
+
 def parse(spec: str, machine: str = "reference") -> ControllerSpec:
     """Parse a controller spec: ``baseline``, ``constant[:V]``, ``feedforward[:WINDOW_S]``,
     ``rl[:PATH]``, ``oracle[:LEAD_S[:FACTOR]]`` or ``profile:FILE``.
@@ -100,9 +108,9 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
             "counterff", "counterff", lambda p: pc.counter_feed_forward(), None, {}
         )
     if kind == "rl":
-        if not arg and not shipped_policy_path(machine).is_file():
-            raise ValueError(f"no policy is shipped for machine {machine!r}: give rl:FILE")
-        return _rl(Path(arg) if arg else shipped_policy_path(machine), "rl" if not arg else None)
+        if arg:
+            return _rl(Path(arg))
+        return _rl(require_shipped_policy(machine, "rl:FILE"), "rl")
     if kind == "oracle":
         return _oracle(arg)
     if kind == "profile":
