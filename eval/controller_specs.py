@@ -84,8 +84,11 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
     detections (whole control steps, at most the 10-s inflow window).
     ``profile:FILE`` replays a speed profile open-loop (``eval.run --log`` writes
     one per trace; see :mod:`eval.profile_log`), with the delays it was recorded with.
-    ``bound[:GENERATIONS[:POPULATION]]`` is the searched bound of each trace
-    (:mod:`eval.profile_search`), with the shipped policy's delays.
+    ``bound[:GENERATIONS[:POPULATION[:smooth]]]`` is the searched bound of each
+    trace (:mod:`eval.profile_search`; ``smooth``: the smoothest profile found that
+    meets the constraints, instead of the fewest losses), with the delays of
+    ``machine``'s shipped policy (the machine file's where none is shipped), seeded
+    from that policy.
     ``rl`` alone is the policy shipped for ``machine`` (a shipped machine's name).
     ``counterff:lp``, ``counterff:fb`` and ``mpc`` are the engineered controllers,
     their parameters in the string (:mod:`eval.engineered_specs`; bare: the presets).
@@ -116,13 +119,13 @@ def parse(spec: str, machine: str = "reference") -> ControllerSpec:
     if kind == "profile":
         return _profile(arg)
     if kind == "bound":
-        return _bound(arg)
+        return _bound(arg, machine)
     raise ValueError(
         f"unknown controller {spec!r}: use baseline, constant[:SPEED_M_PER_S], "
         "feedforward[:WINDOW_S], counterff, counterff:lp[:tau=S][:rate=X][:window=S], "
         "counterff:fb[:kp=K][:ref=E][:tau=S][:rate=X][:window=S], mpc[:candidates=N][:horizon=S]"
         "[:spread=V][:seg=S], rl[:PATH], oracle[:LEAD_S[:FACTOR]], profile:FILE or "
-        "bound[:GENERATIONS[:POPULATION]]"
+        "bound[:GENERATIONS[:POPULATION[:smooth]]]"
     )
 
 
@@ -211,15 +214,27 @@ def _profile(arg: str) -> ControllerSpec:
     return ControllerSpec(f"profile:{arg}", "profile", make, delta, over, steps=last + 1)
 
 
-def _bound(arg: str) -> ControllerSpec:
-    gens_arg, _, pop_arg = arg.partition(":")
+def _bound(arg: str, machine: str = "reference") -> ControllerSpec:
+    """The searched bound on ``machine``: seeded from its shipped policy (where one is
+    shipped), ``counterff`` and the oracle, run with that policy's delays (else the
+    machine file's)."""
+    gens_arg, _, rest = arg.partition(":")
+    pop_arg, _, objective = rest.partition(":")
     default = profile_search.SearchConfig()
     gens = int(_number(gens_arg, default.generations, 0, 200, "bound generations"))
     pop = int(_number(pop_arg, default.population, 8, 1024, "bound population"))
-    cfg = profile_search.SearchConfig(generations=gens, population=pop, elites=max(2, pop // 8))
-    seeds = [parse(s) for s in profile_search.DEFAULT_SEEDS]
-    shipped = parse("rl")  # the bound runs with the shipped policy's delays
-    over = {k: v for k, v in shipped.env_overrides.items() if k == "gamma_s"}
+    cfg = profile_search.SearchConfig(
+        generations=gens, population=pop, elites=max(2, pop // 8),
+        objective=objective or default.objective,
+    )  # fmt: skip
+    has_policy = shipped_policy_path(machine).is_file()  # not on wide
+    names = profile_search.DEFAULT_SEEDS
+    names += profile_search.SMOOTH_SEEDS if cfg.objective == "smooth" else ()
+    names = [n for n in names if has_policy or n != "rl"]
+    seeds = [parse(s, machine) for s in names]
+    shipped = parse("rl", machine) if has_policy else None  # the bound runs with its delays
+    over = {k: v for k, v in (shipped.env_overrides if shipped else {}).items() if k == "gamma_s"}
+    delta = shipped.delta_s if shipped else None
 
     def make(params, actions):
         last = actions.shape[0] - 1
@@ -231,4 +246,4 @@ def _bound(arg: str) -> ControllerSpec:
 
     name = "bound" + (f":{arg}" if arg else "")
     inputs = functools.partial(profile_search.BoundInputs, cfg, seeds)
-    return ControllerSpec(name, "bound", make, shipped.delta_s, over, inputs=inputs)
+    return ControllerSpec(name, "bound", make, delta, over, inputs=inputs)

@@ -7,6 +7,13 @@ compiled call and keeps the best (elitism), so the result is never worse than th
 profiles it starts from. It starts from the profiles of given controllers
 (``rl``, ``counterff``, ``oracle:6:1`` by default), each made feasible.
 
+With the ``smooth`` objective (``bound:G:P:smooth``) the order is instead the
+smoothest profile that meets the constraints: boxes, then the products lost beyond
+the 0.2 % that performance >= 99.8 % allows, then mean |a_B| (:func:`smooth_key`),
+seeded from the engineered presets too. It asks how smoothly the belt can be run
+at all while every constraint holds, the trade a judged target on mean |a_B| is
+about.
+
 Feasible means what a controller may command: speeds in [v_min, v_max] and a change
 of at most ``RATE_MARGIN * a_max * dk`` from one control step to the next (from
 the warm-up's command on), so the executed speed respects a_B,max at every step.
@@ -27,11 +34,30 @@ from tqdm import tqdm
 
 from eval import replay
 from eval.compare import rank_key  # the order every comparison uses
+from eval.tables import PERF_MIN
 from packline import env, episode
 from packline import trace_scenario as ts
 
 RATE_MARGIN = 0.999  # below a_max: float32 mapping of actions must not cross it
 DEFAULT_SEEDS = ("rl", "counterff", "oracle:6:1")
+SMOOTH_SEEDS = ("counterff:lp", "counterff:fb")  # added for the smooth objective
+OBJECTIVES = ("lost", "smooth")
+
+
+def excess_lost(row: dict) -> int:
+    """Products lost beyond what performance >= 99.8 % allows (0 when it is met)."""
+    if row["performance_pct"] >= PERF_MIN:
+        return 0
+    decided = row["products_packed"] + row["products_lost"]
+    allowed = int(decided * (100.0 - PERF_MIN) / 100.0)
+    return max(1, row["products_lost"] - allowed)
+
+
+def smooth_key(row: dict) -> tuple:
+    """Boxes (empty + partly filled), then :func:`excess_lost`, then mean |a_B|, then
+    lost products: the smoothest profile that meets the constraints comes first."""
+    boxes = row["lost_empty_boxes"] + row["lost_partial_boxes"]
+    return (boxes, excess_lost(row), row["mean_abs_accel"], row["products_lost"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +72,8 @@ class SearchConfig:
         decay: sigma's factor per generation.
         knot_s: seconds between the perturbation's knots.
         seed: PRNG seed of the search's noise.
+        objective: ``lost`` (:func:`eval.compare.rank_key`: boxes, lost, mean
+            |a_B|) or ``smooth`` (:func:`smooth_key`).
     """
 
     generations: int = 8
@@ -55,6 +83,16 @@ class SearchConfig:
     decay: float = 0.7
     knot_s: float = 8.0
     seed: int = 0
+    objective: str = "lost"
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"bound objective {self.objective!r}: use one of {OBJECTIVES}")
+
+    @property
+    def key(self):
+        """The order candidates are ranked by (smaller first)."""
+        return smooth_key if self.objective == "smooth" else rank_key
 
 
 def project(commands: np.ndarray, v0: float, params) -> np.ndarray:
@@ -126,31 +164,36 @@ def search(params, n: int, key, seeds: dict[str, np.ndarray], v0: float, cfg: Se
 
     Returns:
         (commands float32 [n], metrics, history): the best profile, its metrics,
-        and per generation the best rank key so far (the seeds' first).
+        and per generation the best key so far (``cfg.key``; the seeds' first).
     """
-    scorer = scorer or make_scorer()
+    scorer, rk = scorer or make_scorer(), cfg.key
     rng = np.random.default_rng(cfg.seed)
     names = list(seeds)
     cands = project(np.stack([seeds[s] for s in names]), v0, params)
     pad = -len(cands) % cfg.population
     scored = _scores(scorer, params, n, key, np.concatenate([cands, cands[:1].repeat(pad, 0)]))
     scored = scored[: len(cands)]
-    order = sorted(range(len(cands)), key=lambda i: rank_key(scored[i]))
+    order = sorted(range(len(cands)), key=lambda i: rk(scored[i]))
     best, best_m = cands[order[0]], scored[order[0]]
-    history = [dict(generation=0, start=names[order[0]], key=rank_key(best_m))]
+    history = [dict(generation=0, start=names[order[0]], key=rk(best_m))]
     centre, sigma = best.astype(np.float64), cfg.sigma
     bar = tqdm(range(1, cfg.generations + 1), desc="bound", disable=not progress, file=sys.stderr)
     for g in bar:
         pop = project(centre + _noise(rng, cfg.population - 1, n, cfg, sigma), v0, params)
         pop = np.concatenate([best[None], pop])  # the best so far stays in (elitism)
         scored = _scores(scorer, params, n, key, pop)
-        order = sorted(range(len(pop)), key=lambda i: rank_key(scored[i]))
-        if rank_key(scored[order[0]]) < rank_key(best_m):
+        order = sorted(range(len(pop)), key=lambda i: rk(scored[i]))
+        if rk(scored[order[0]]) < rk(best_m):
             best, best_m = pop[order[0]], scored[order[0]]
         centre = pop[order[: cfg.elites]].astype(np.float64).mean(axis=0)
         sigma *= cfg.decay
-        history.append(dict(generation=g, key=rank_key(best_m)))
-        bar.set_postfix_str(f"boxes={history[-1]['key'][0]} lost={history[-1]['key'][1]}")
+        history.append(dict(generation=g, key=rk(best_m)))
+        k = history[-1]["key"]
+        bar.set_postfix_str(
+            f"boxes={k[0]} lost={k[1]}"
+            if cfg.objective == "lost"
+            else f"boxes={k[0]} over={k[1]} |a|={k[2]:.2e}"
+        )
     return best, best_m, history
 
 

@@ -68,6 +68,36 @@ def test_rank_is_boxes_then_lost_then_smoothness():
     assert sorted([a, b, c], key=eb.rank_key) == [c, b, a]
 
 
+def _row(lost, packed=1000, boxes=0, accel=0.002):
+    return dict(
+        lost_empty_boxes=0, lost_partial_boxes=boxes, products_lost=lost,
+        products_packed=packed, mean_abs_accel=accel,
+        performance_pct=100.0 * packed / (packed + lost),
+    )  # fmt: skip
+
+
+def test_smooth_rank_is_boxes_then_constraint_then_smoothness():
+    met_rough, met_smooth = _row(2, accel=0.003), _row(2, accel=0.001)  # 99.80 %: met
+    missed = _row(3, packed=997, accel=0.0005)  # 99.70 %: one product over
+    boxed = _row(0, boxes=1, accel=0.0)
+    assert eb.excess_lost(met_rough) == 0 and eb.excess_lost(missed) == 1
+    assert eb.excess_lost(_row(30, packed=970)) == 28  # 2 of 1,000 allowed
+    assert sorted([boxed, missed, met_rough, met_smooth], key=eb.smooth_key) == [
+        met_smooth, met_rough, missed, boxed,
+    ]  # fmt: skip
+    assert sorted([met_rough, missed], key=eb.rank_key) == [met_rough, missed]
+
+
+def test_bound_objective_is_parsed_and_checked():
+    spec = ec.parse("bound:3:16:smooth")
+    cfg, specs = spec.inputs.args[:2]
+    assert (cfg.generations, cfg.population, cfg.objective) == (3, 16, "smooth")
+    assert cfg.key is eb.smooth_key and ec.parse("bound").inputs.args[0].key is eb.rank_key
+    assert [s.name for s in specs][-2:] == ["counterff:lp", "counterff:fb"]
+    with pytest.raises(ValueError, match="bound objective 'fast'"):
+        ec.parse("bound:3:16:fast")
+
+
 def test_project_limits_rate_and_range():
     params = env.make_params()
     out = eb.project(np.array([[0.5, 0.5, -1.0, 0.14, 0.14]]), 0.14, params)
