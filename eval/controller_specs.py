@@ -231,8 +231,8 @@ def _bound(arg: str, machine: str = "reference") -> ControllerSpec:
     names = profile_search.DEFAULT_SEEDS
     names += profile_search.SMOOTH_SEEDS if cfg.objective == "smooth" else ()
     names = [n for n in names if has_policy or n != "rl"]
-    seeds = [parse(s, machine) for s in names]
     shipped = parse("rl", machine) if has_policy else None  # the bound runs with its delays
+    seeds = [shipped if n == "rl" else parse(n, machine) for n in names]  # one load of it
     over = {k: v for k, v in (shipped.env_overrides if shipped else {}).items() if k == "gamma_s"}
     delta = shipped.delta_s if shipped else None
 
