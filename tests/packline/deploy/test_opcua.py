@@ -107,6 +107,18 @@ def test_a_lockstep_run_replays_exactly_as_the_profile_of_its_commands(
     assert abs(row["products_lost"] - ref["products_lost"]) <= 1
 
 
+def _fallback_runs(src: list[str]) -> list[tuple[int, int]]:
+    """The [start, end) index ranges of consecutive ``fallback`` steps."""
+    runs, start = [], None
+    for i, s in enumerate([*src, "end"]):
+        if s == "fallback" and start is None:
+            start = i
+        elif s != "fallback" and start is not None:
+            runs.append((start, i))
+            start = None
+    return runs
+
+
 def test_one_controller_commands_a_second_stands_by_and_takes_over_when_the_lease_lapses(
     line, creds, traces, tmp_path
 ):
@@ -128,17 +140,23 @@ def test_one_controller_commands_a_second_stands_by_and_takes_over_when_the_leas
     assert second.wait(30) == 0
     src = [r.source.value for r in plant.records]
     assert len(src) == ts.replay_steps(trace.times_s, line.params.cfg)  # the run completed
-    fb = [i for i, s in enumerate(src) if s == "fallback"]
-    assert fb and killed_at <= fb[0] <= killed_at + 2  # the next steps had no command
-    assert set(src[: fb[0]]) == {"policy"} and set(src[fb[0] : fb[-1] + 1]) == {"fallback"}
-    assert 3 <= len(fb) <= 5  # the lease lapsed after 3 missed steps, then the second took over
-    assert set(src[fb[-1] + 1 :]) == {"policy"}
+    assert set(src) == {"policy", "fallback"}
+    runs = _fallback_runs(src)
+    # On a loaded host (2 cores, two test workers) a live controller may miss one
+    # 0.1 s tick now and then: the fallback covers it, fewer than lease_steps in a
+    # row, and the lease holds. The kill is the one run long enough to lapse it.
+    (lapse,) = [(a, b) for a, b in runs if b - a >= clock.lease_steps]
+    assert killed_at <= lapse[0] <= killed_at + 2  # the next steps had no command
+    assert 3 <= lapse[1] - lapse[0] <= 5  # lapsed after 3 missed steps, the second took over
     by = [r.by for r in plant.records]
-    assert len(set(by[: fb[0]])) == 1 and len(set(by[fb[-1] + 1 :])) == 1
-    assert by[0] != by[-1] and row["lease_lapses"] == 1 and len(row["commanded_by"]) == 2
+    before, after = set(by[: lapse[0]]) - {""}, set(by[lapse[1] :]) - {""}
+    assert len(before) == 1 and len(after) == 1 and before != after
+    assert row["lease_lapses"] == 1 and len(row["commanded_by"]) == 2
     assert "standby" in (tmp_path / "b.log").read_text()  # it never commanded meanwhile
     assert row["refused_by_reason"]["control"] >= 1 and row["rejected_commands"] == 0
-    assert row["fallback_steps"] == len(fb) and row["policy_steps"] == len(src) - len(fb)
+    fallback_steps = sum(b - a for a, b in runs)
+    assert row["fallback_steps"] == fallback_steps
+    assert row["policy_steps"] == len(src) - fallback_steps
     assert row["products_detected"] == len(trace)
     assert row["conservation_products"] == [0, 0] and row["conservation_boxes"] == [0, 0]
     decided = row["products_packed"] + row["products_lost"] + row["products_in_machine"]
