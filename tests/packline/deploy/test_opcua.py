@@ -7,6 +7,7 @@ controller``), with certificates, users and a password made in tmp_path.
 """
 
 import asyncio
+import itertools
 import json
 import math
 import subprocess
@@ -109,13 +110,12 @@ def test_a_lockstep_run_replays_exactly_as_the_profile_of_its_commands(
 
 def _fallback_runs(src: list[str]) -> list[tuple[int, int]]:
     """The [start, end) index ranges of consecutive ``fallback`` steps."""
-    runs, start = [], None
-    for i, s in enumerate([*src, "end"]):
-        if s == "fallback" and start is None:
-            start = i
-        elif s != "fallback" and start is not None:
-            runs.append((start, i))
-            start = None
+    runs, start = [], 0
+    for source, group in itertools.groupby(src):
+        end = start + len(list(group))
+        if source == "fallback":
+            runs.append((start, end))
+        start = end
     return runs
 
 
@@ -154,9 +154,8 @@ def test_one_controller_commands_a_second_stands_by_and_takes_over_when_the_leas
     assert row["lease_lapses"] == 1 and len(row["commanded_by"]) == 2
     assert "standby" in (tmp_path / "b.log").read_text()  # it never commanded meanwhile
     assert row["refused_by_reason"]["control"] >= 1 and row["rejected_commands"] == 0
-    fallback_steps = sum(b - a for a, b in runs)
-    assert row["fallback_steps"] == fallback_steps
-    assert row["policy_steps"] == len(src) - fallback_steps
+    assert row["fallback_steps"] == src.count("fallback")
+    assert row["policy_steps"] == src.count("policy")
     assert row["products_detected"] == len(trace)
     assert row["conservation_products"] == [0, 0] and row["conservation_boxes"] == [0, 0]
     decided = row["products_packed"] + row["products_lost"] + row["products_in_machine"]
