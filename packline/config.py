@@ -56,6 +56,9 @@ class EnvConfig:
         inflow_source: what the agent's inflow features count: ``"counter"`` (the
             infeed counter, ``counter_lead_s`` ahead of the vision; the spec) or
             ``"vision"`` (the detections, the paper's literal features; an ablation).
+        obs_imbalance: the frame ends with one more feature, the box slots' balance
+            (:func:`packline.slot_balance.imbalance` in boxes' worth of slots, what
+            ``counterff:fb`` feeds back on; not the spec's observation, opt-in).
         warmup_array: the warm-up's length is ``EnvParams.warmup_steps`` (an array:
             lines of several warm-ups share one program, ``eval.sweeps``) instead of
             ``warmup_s`` (a static loop, the default: the program the shipped
@@ -81,6 +84,7 @@ class EnvConfig:
     scenario_events: int = 8
     infeed_capacity: int = 32
     inflow_source: str = "counter"
+    obs_imbalance: bool = False
     warmup_array: bool = False
 
     def __post_init__(self):
@@ -101,8 +105,9 @@ class EnvConfig:
 
     @property
     def n_features(self) -> int:
-        """Features of one observation frame: 8 and one inflow feature per lane."""
-        return FRAME_FIXED + self.n_lanes
+        """Features of one observation frame: 8, one inflow feature per lane, and the
+        slot balance with ``obs_imbalance``."""
+        return FRAME_FIXED + self.n_lanes + int(self.obs_imbalance)
 
     @property
     def ticks_per_step(self) -> int:

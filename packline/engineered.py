@@ -23,10 +23,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from packline import delays
-from packline import infeed as ifd
-from packline import products as pr
-from packline.belts import box_x
-from packline.boxes import box_pattern
+from packline import slot_balance as sb
 from packline.config import EnvParams, matched_speed
 from packline.env import EnvState, clipped_action_of_speed
 from packline.timing import ticks
@@ -95,60 +92,17 @@ def low_pass(tau_s: float = 20.0, rate: float = 0.0, window_s: float = 10.0):
     return act
 
 
-def _serving_robot(state: EnvState, params: EnvParams):
-    """Each box layer's robot: its centre and its place window's end (float32 [B, L] each)."""
-    b = state.boxes
-    pattern = box_pattern(b, params)
-    layers = jnp.arange(b.placed.shape[1])
-    serves = (params.robot_pattern[None, None, :] == pattern[:, None, None]) & (
-        params.robot_layer[None, None, :] == layers[None, :, None]
-    )  # [B, L, R]
-    centre = jnp.max(jnp.where(serves, params.robot_x, -jnp.inf), axis=2)
-    return centre, centre + params.place_half
-
-
 def usable_free_slots(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """Free slots of boxes on the belt that a robot can still fill (float32 []).
-
-    A layer's slots neither placed nor reserved, of a box not yet past the end of
-    the place window of the robot serving its pattern and that layer.
-    """
-    b = state.boxes
-    free = jnp.maximum(params.slots_per_layer - b.placed - b.reserved, 0)  # [B, L]
-    _, hi = _serving_robot(state, params)
-    x = box_x(b.index, state.travel, params)[:, None]
-    return jnp.sum(jnp.where(b.active[:, None] & (x <= hi), free, 0)).astype(jnp.float32)
-
-
-def known_products(state: EnvState) -> jnp.ndarray:
-    """Products counted that hold no slot yet: on the infeed, or detected and
-    unassigned (float32 [])."""
-    on_infeed = jnp.sum(ifd.size(state.inflow.infeed))
-    return (on_infeed + jnp.sum(pr.count(state.products))).astype(jnp.float32)
-
-
-def known_span_s(params: EnvParams) -> jnp.ndarray:
-    """How long a product is known and holds no slot on a line running well, s: its
-    transit from the counter to the vision and on to the planning point."""
-    return params.counter_lead_s + params.plan_x / params.v_product
+    """:func:`packline.slot_balance.usable_free_slots` of the line at k (float32 [])."""
+    return sb.usable_free_slots(state.boxes, state.travel, params)
 
 
 def imbalance(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """Usable free slots against the products known for them (float32 [], products).
-
-    ``F - (D - r T)``: the free slots a robot can still fill (``F``,
-    :func:`usable_free_slots`) less the known products without a slot (``D``,
-    :func:`known_products`) beyond what a steady flow at the counted rate ``r``
-    holds over their span ``T`` (:func:`known_span_s`). Positive: more room in
-    reach than the products coming need (slots at risk of leaving empty: slow
-    down); negative: products at risk of finding no slot. ``F`` is set by where
-    the robots stand, not by the rate, so on a steady line the imbalance settles
-    near a constant at any rate (``ref`` of :func:`feedback`).
-    """
-    dk, n = params.cfg.control_s, params.cfg.inflow_steps
-    rate = jnp.sum(state.counts[-n:]).astype(jnp.float32) / (n * dk)
-    excess = known_products(state) - rate * known_span_s(params)
-    return usable_free_slots(state, params) - excess
+    """:func:`packline.slot_balance.imbalance` of the line at k (float32 [], products):
+    usable free slots against the products known for them."""
+    return sb.imbalance(
+        state.boxes, state.travel, state.counts, state.inflow.infeed, state.products, params
+    )
 
 
 def feedback(

@@ -21,6 +21,7 @@ from packline import observation as ob
 from packline import products as pr
 from packline import robots as rbt
 from packline import scenarios as sc
+from packline import slot_balance as sb
 from packline.batching import batched_like
 from packline.config import EnvParams, make_params, matched_speed
 from packline.reward import reward as penalty
@@ -49,7 +50,7 @@ class EnvState:
     inflow: sc.InflowState
     buckets: jnp.ndarray  # int32 [W, n_lanes] detections per lane in each of the last W steps
     counts: jnp.ndarray  # int32 [W, n_lanes] infeed-counter passes per lane, the last W steps
-    history: jnp.ndarray  # float32 [H, F] observation frames (F = 8 + n_lanes), oldest first
+    history: jnp.ndarray  # float32 [H, F] observation frames (F = cfg.n_features), oldest first
     counters: mt.Counters
 
 
@@ -59,7 +60,7 @@ def obs_dim(params: EnvParams) -> int:
 
 
 def observe(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """Flat observation float32 [history * F], oldest frame first (F = 8 + n_lanes)."""
+    """Flat observation float32 [history * F], oldest frame first (F = cfg.n_features)."""
     return state.history.reshape(-1)
 
 
@@ -110,13 +111,18 @@ def clipped_action_of_speed(speed, params: EnvParams) -> jnp.ndarray:
     return action_of_speed(jnp.clip(speed, params.v_min, params.v_max), params)
 
 
-def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) -> jnp.ndarray:
+def feed_forward_action(
+    obs: jnp.ndarray, params: EnvParams, frames: int = 1, kp: float = 0.0, ref: float = 56.0
+) -> jnp.ndarray:
     """The action of the matched speed for the inflow the observation measured.
 
     Reads the inflow features (products/min over the inflow window, 10 s by default)
     back from [-1, 1], of the newest frame or averaged over the newest ``frames``
     frames of the history; a prior a policy may act around (see
-    ``PPOConfig.ff_prior`` and ``PPOConfig.prior_frames``).
+    ``PPOConfig.ff_prior`` and ``PPOConfig.prior_frames``). With ``kp`` (an
+    ``obs_imbalance`` observation) the speed is ``counterff:fb``'s without its filter:
+    the matched speed less ``kp (e - ref)`` slots' pitch, ``e`` the newest frame's
+    slot balance (:func:`packline.engineered.feedback`'s correction).
 
     Args:
         obs: float32 [..., D] flat observations, D >= ``obs_dim(params)`` (any
@@ -124,6 +130,8 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) ->
         params: machine parameters.
         frames: static, 1 <= frames <= history: how many of the newest frames the
             inflow is averaged over (1: the newest frame alone).
+        kp: static gain, 1/s (0: the matched speed alone); needs ``cfg.obs_imbalance``.
+        ref: static set point of the slot balance, products.
 
     Returns:
         float32 [...] action in [-1, 1].
@@ -131,10 +139,16 @@ def feed_forward_action(obs: jnp.ndarray, params: EnvParams, frames: int = 1) ->
     history, n_feat, n_lanes = params.cfg.history, params.cfg.n_features, params.cfg.n_lanes
     if not 1 <= frames <= history:
         raise ValueError(f"prior frames must be in [1, history={history}], got {frames}")
+    if kp and not params.cfg.obs_imbalance:
+        raise ValueError("a prior with feedback (kp) needs an obs_imbalance observation")
     framed = obs[..., : history * n_feat].reshape(obs.shape[:-1] + (history, n_feat))
     features = jnp.mean(framed[..., history - frames :, 2 : 2 + n_lanes], axis=-2)
     rate = (features + 1.0) * 0.5 * params.inflow_hi  # per min
-    return clipped_action_of_speed(matched_speed(jnp.sum(rate, axis=-1) / 60.0, params), params)
+    speed = matched_speed(jnp.sum(rate, axis=-1) / 60.0, params)
+    if kp:
+        balance = framed[..., -1, -1] * params.box_capacity_products
+        speed = speed - kp * (balance - ref) * params.box_pitch / params.box_capacity_products
+    return clipped_action_of_speed(speed, params)
 
 
 def _tick(carry, i, table, step_tick, params: EnvParams, tk: Ticks):
@@ -250,8 +264,18 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
         cfg.ticks_per_step,
         state.step * cfg.ticks_per_step,
         params,
+        _balance(state, params),
     )
     return state.replace(history=ob.push(state.history, fr)), table, log
+
+
+def _balance(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """The slot balance the frame reads with ``cfg.obs_imbalance`` (float32 [])."""
+    if not params.cfg.obs_imbalance:
+        return jnp.float32(0.0)
+    return sb.imbalance(
+        state.boxes, state.travel, state.counts, state.inflow.infeed, state.products, params
+    )
 
 
 def inflow_buckets(state: EnvState, params: EnvParams) -> jnp.ndarray:

@@ -6,7 +6,10 @@ infeed counter (8 s upstream of the vision, so the count at k is the vision's
 detections in [k - 2, k + 8); ``EnvConfig.inflow_source = "vision"`` counts at
 detection instead, the paper's literal features), distance to box checkout of the
 closest empty box, distances to product checkout of the closest and second closest
-unassigned products. A missing item gives +1 and a 0 presence flag.
+unassigned products. A missing item gives +1 and a 0 presence flag. With
+``EnvConfig.obs_imbalance`` (opt-in, not the spec's) the frame ends with the box slots'
+balance at k (:func:`packline.slot_balance.imbalance`) over one box's slots, unclipped
+and unmapped (about 54 / 24 on a steady reference line).
 
 Matched (the paper's observation matching): the line predicted for k + gamma +
 delta from the state at k alone, in closed form: products moved by v_P (gamma +
@@ -59,11 +62,12 @@ def _product_features(pool, tick, params: EnvParams):
     return out
 
 
-def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvParams):
+def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvParams, balance=0.0):
     """One observation frame, float32 [cfg.n_features] (10 on the reference).
 
     Order: current and previous speed, one inflow feature per lane (lane 0 first),
-    the empty box's and the two products' distances, then their three flags.
+    the empty box's and the two products' distances, their three flags, then with
+    ``cfg.obs_imbalance`` the slot balance over a box's slots.
 
     Args:
         speeds: float32 [2, 2] (matched, plain) x (current, previous) speed.
@@ -73,6 +77,8 @@ def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvPa
         table: committed travel table; ``offset`` its index for the instant.
         tick: int32 [] tick of the control instant.
         params: machine parameters.
+        balance: float32 [] the slot balance at k, products (read with
+            ``cfg.obs_imbalance`` alone).
     """
     ahead = jnp.where(params.obs_matching, params.gamma_s + params.delta_s, 0.0)
     ahead_ticks = jnp.round(ahead / params.cfg.dt).astype(jnp.int32)
@@ -84,7 +90,9 @@ def frame(speeds, inflow_counts, pool, boxes, table, offset, tick, params: EnvPa
     box_v, box_f = _box_feature(boxes, travel, params)
     (p1, f1), (p2, f2) = _product_features(pool, tick + ahead_ticks, params)
     rates = [rate[lane] for lane in range(rate.shape[0])]
-    return jnp.stack([v[0], v[1], *rates, box_v, p1, p2, box_f, f1, f2]).astype(jnp.float32)
+    extra = [balance / params.box_capacity_products] if params.cfg.obs_imbalance else []
+    features = [v[0], v[1], *rates, box_v, p1, p2, box_f, f1, f2, *extra]
+    return jnp.stack(features).astype(jnp.float32)
 
 
 def push(history: jnp.ndarray, new_frame: jnp.ndarray) -> jnp.ndarray:

@@ -26,6 +26,9 @@ TRAINING_ONLY_KEYS = ("event_prob", "stop_prob", "dt")
 SCENARIO_OPTION_KEYS = ("stop_max_s", "both_stop_prob", "surge_lo", "surge_hi", "startup_prob")
 # Reward weights added later, passed to make_params only when set (as above).
 LATE_REWARD_KEYS = ("mu_accel",)
+# Observation options added later: passed to make_params, and part of what a policy is
+# evaluated with (`env_overrides`), only when set (every earlier file is without them).
+LATE_ENV_KEYS = ("obs_imbalance",)
 # Reward weights of the training environment (they do not change evaluation metrics).
 REWARD_KEYS = ("mu_prod", "mu_box", "mu_partial", "zeta")
 
@@ -52,6 +55,9 @@ _LATE_DEFAULTS = {
     "prior_frames": 1,
     "machine": "reference",
     "env_one_at_a_time": False,
+    "obs_imbalance": False,
+    "prior_kp": 0.0,
+    "prior_ref": 56.0,
 }
 # gamma_s and delta_s at this value mean the machine file's delays (resolved when the
 # config is made; a config always holds the numbers it trains with).
@@ -132,6 +138,15 @@ _HELP = {
     "--privileged-critic",
     "ff_prior": "the actor's mean is the env's feed_forward_action of the observation "
     "(packline: the matched speed of the measured inflow) plus the MLP's output",
+    "obs_imbalance": "each observation frame ends with the box slots' balance (usable free "
+    "slots against the products known for them, packline.slot_balance; what counterff:fb "
+    "feeds back on): not the spec's observation; a policy trained with it is refused by the "
+    "numpy runtime and the ONNX export (no machine publishes the feature yet)",
+    "prior_kp": "with --ff-prior and --obs-imbalance: the prior is counterff:fb's speed, the "
+    "matched speed less prior_kp x (balance - prior_ref) x a slot's pitch (1/s; 0: the "
+    "matched speed alone; counterff:fb's preset: 0.005)",
+    "prior_ref": "the slot balance the prior's feedback holds (products; counterff:fb's "
+    "preset: 56)",
     "prior_frames": "with --ff-prior: the prior's inflow is averaged over this many newest "
     "frames of the observation's history (1: the newest frame alone)",
     "init_log_std": "initial log std of the Gaussian policy",
@@ -198,6 +213,11 @@ class PPOConfig:
         prior_frames: the prior's inflow is the mean of the newest ``prior_frames``
             frames of the observation's history (1, the default: the newest frame
             alone; a late option, left out of `to_dict` at 1).
+        obs_imbalance: each frame ends with the box slots' balance
+            (``EnvConfig.obs_imbalance``; a late option, off and left out of `to_dict`).
+        prior_kp, prior_ref: with ``ff_prior`` and ``obs_imbalance``, the prior is
+            ``counterff:fb``'s speed without its filter: the matched speed less
+            ``prior_kp x (balance - prior_ref)`` slots' pitch (late options; 0: off).
         init_log_std: initial state-independent log std of the policy.
         reward_scale: reward multiplier applied before GAE.
         normalize_rewards: divide (scaled) rewards by the running std of the
@@ -262,6 +282,9 @@ class PPOConfig:
     actor_state: bool = False
     ff_prior: bool = True
     prior_frames: int = 5
+    obs_imbalance: bool = False
+    prior_kp: float = 0.0
+    prior_ref: float = 56.0
     # Pre-processing.
     reward_scale: float = 1.0
     normalize_rewards: bool = True
@@ -302,6 +325,11 @@ class PPOConfig:
                 f"prior_frames must be in [1, history={self.history}], got "
                 f"{self.prior_frames} (--prior-frames: the frames the ff_prior averages)"
             )
+        if self.prior_kp != 0.0 and not (self.ff_prior and self.obs_imbalance):
+            raise ValueError(
+                f"prior_kp={self.prior_kp} needs ff_prior and obs_imbalance (the prior's "
+                "feedback reads the observation's slot balance)"
+            )
         for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -326,15 +354,18 @@ class PPOConfig:
         """Keyword arguments for `env.make_params`."""
         keys = (*ENV_OVERRIDE_KEYS, *REWARD_KEYS, *TRAINING_ONLY_KEYS, "episode_s")
         out = {k: getattr(self, k) for k in keys}
-        for k in (*SCENARIO_OPTION_KEYS, *LATE_REWARD_KEYS, "machine"):
+        for k in (*SCENARIO_OPTION_KEYS, *LATE_REWARD_KEYS, *LATE_ENV_KEYS, "machine"):
             if getattr(self, k) != _LATE_DEFAULTS[k]:
                 out[k] = getattr(self, k)
         return out
 
     @property
     def env_overrides(self) -> dict[str, Any]:
-        """The environment options a trained policy must be evaluated with."""
-        return {k: getattr(self, k) for k in ENV_OVERRIDE_KEYS}
+        """The environment options a trained policy must be evaluated with (the late
+        ones only when set)."""
+        out = {k: getattr(self, k) for k in ENV_OVERRIDE_KEYS}
+        out.update({k: getattr(self, k) for k in LATE_ENV_KEYS if getattr(self, k)})
+        return out
 
     def replace(self, **changes: Any) -> PPOConfig:
         """Returns a copy with `changes` applied (validated).

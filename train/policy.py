@@ -55,6 +55,8 @@ class Policy:
             `actor_extra` (static; see `PPOConfig.actor_state`).
         prior_frames: newest history frames the prior's inflow is averaged over
             (static; see `PPOConfig.prior_frames`).
+        prior_kp, prior_ref: the prior's feedback on the observation's slot balance
+            (static; see `PPOConfig.prior_kp`; 0: none).
         machine_json: the machine record of the file (`Machine.record` as JSON; static),
             empty for the reference line.
     """
@@ -70,6 +72,8 @@ class Policy:
     ff_prior: bool = struct.field(pytree_node=False, default=False)
     actor_state: bool = struct.field(pytree_node=False, default=False)
     prior_frames: int = struct.field(pytree_node=False, default=1)
+    prior_kp: float = struct.field(pytree_node=False, default=0.0)
+    prior_ref: float = struct.field(pytree_node=False, default=56.0)
     machine_json: str = struct.field(pytree_node=False, default="")
 
     @property
@@ -125,7 +129,8 @@ class Policy:
         if self.ff_prior:
             from packline.env import feed_forward_action  # the one env with a prior
 
-            mean = mean + feed_forward_action(raw, env_params, self.prior_frames)
+            feedback = (self.prior_kp, self.prior_ref) if self.prior_kp else ()
+            mean = mean + feed_forward_action(raw, env_params, self.prior_frames, *feedback)
         return networks.deterministic_action(mean).astype(jnp.float32)
 
 
@@ -177,6 +182,8 @@ def make_policy(
         ff_prior=bool(config.ff_prior),
         actor_state=bool(config.actor_state),
         prior_frames=int(config.prior_frames),
+        prior_kp=float(config.prior_kp),
+        prior_ref=float(config.prior_ref),
         machine_json=json.dumps(record, sort_keys=True) if record else "",
     )
 

@@ -267,7 +267,13 @@ def prior_action(raw_obs: jnp.ndarray, env, env_params, config) -> jnp.ndarray:
     `config.ff_prior`, else the env's `feed_forward_action` of the raw input)."""
     if not config.ff_prior:
         return jnp.zeros(raw_obs.shape[:-1], jnp.float32)
-    return env.feed_forward_action(raw_obs, env_params, config.prior_frames).astype(jnp.float32)
+    if config.prior_kp:
+        act = env.feed_forward_action(
+            raw_obs, env_params, config.prior_frames, config.prior_kp, config.prior_ref
+        )
+    else:
+        act = env.feed_forward_action(raw_obs, env_params, config.prior_frames)
+    return act.astype(jnp.float32)
 
 
 def accumulate_episode(acc: EpisodeAcc, reward, info, done) -> tuple[EpisodeAcc, EpisodeEnd]:
