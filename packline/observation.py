@@ -9,7 +9,7 @@ closest empty box, distances to product checkout of the closest and second close
 unassigned products. A missing item gives +1 and a 0 presence flag. With
 ``EnvConfig.obs_imbalance`` (opt-in, not the spec's) the frame ends with the box slots'
 balance at k (:func:`packline.slot_balance.imbalance`) over one box's slots, unclipped
-and unmapped (about 54 / 24 on a steady reference line).
+and unmapped (about 54 / 12 on a steady reference line).
 
 Matched (the paper's observation matching): the line predicted for k + gamma +
 delta from the state at k alone, in closed form: products moved by v_P (gamma +

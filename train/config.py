@@ -140,8 +140,8 @@ _HELP = {
     "(packline: the matched speed of the measured inflow) plus the MLP's output",
     "obs_imbalance": "each observation frame ends with the box slots' balance (usable free "
     "slots against the products known for them, packline.slot_balance; what counterff:fb "
-    "feeds back on): not the spec's observation; a policy trained with it is refused by the "
-    "numpy runtime and the ONNX export (no machine publishes the feature yet)",
+    "feeds back on): not the spec's observation; a plant publishes it with python -m "
+    "packline.deploy plant --obs-imbalance",
     "prior_kp": "with --ff-prior and --obs-imbalance: the prior is counterff:fb's speed, the "
     "matched speed less prior_kp x (balance - prior_ref) x a slot's pitch (1/s; 0: the "
     "matched speed alone; counterff:fb's preset: 0.005)",

@@ -69,9 +69,25 @@ def _actor(g: _Graph, policy: PolicyRuntime, x: str) -> str:
     return x
 
 
-def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
+def _feedback(g: _Graph, c: PriorF32, obs: str, speed: str, kp: float, ref: float) -> str:
+    """The prior's feedback on the slot balance (the newest frame's last feature), in
+    runtime.prior_action's order: ``speed - kp (balance - ref) pitch / slots``."""
+    index = g.index("prior_balance_index", [c.history * c.n_features - 1])
+    x = g.op("Gather", obs, index, out="balance_feature", axis=1)
+    x = g.op("Mul", x, "prior_slots_per_box", out="balance")
+    x = g.op("Sub", x, g.const("prior_ref", ref), out="balance_off_ref")
+    x = g.op("Mul", g.const("prior_kp", kp), x, out="feedback_slots")
+    x = g.op("Mul", x, "prior_box_pitch", out="feedback_m")
+    x = g.op("Div", x, "prior_slots_per_box", out="feedback_speed")
+    return g.op("Sub", speed, x, out="matched_speed_with_feedback")
+
+
+def _prior(
+    g: _Graph, c: PriorF32, obs: str, frames: int, kp: float = 0.0, ref: float = 56.0
+) -> str:
     """``feed_forward_action`` in runtime.prior_action's order: [N, D] -> [N, 1]
-    (the inflow features of the newest ``frames`` frames averaged)."""
+    (the inflow features of the newest ``frames`` frames averaged; with ``kp`` the
+    feedback on the slot balance)."""
     one, half = g.const("one", 1.0), g.const("half", 0.5)
     hi = g.const("prior_inflow_hi", c.inflow_hi)
     lanes = []
@@ -89,6 +105,8 @@ def _prior(g: _Graph, c: PriorF32, obs: str, frames: int) -> str:
     x = g.op("Div", x, g.const("sixty", 60.0), out="inflow_per_s")
     x = g.op("Div", x, g.const("prior_slots_per_box", c.slots_per_box), out="boxes_per_s")
     x = g.op("Mul", x, g.const("prior_box_pitch", c.box_pitch), out="matched_speed")
+    if kp:
+        x = _feedback(g, c, obs, x, kp, ref)
     v_min = g.const("prior_v_min", c.v_min)
     x = g.op("Clip", x, v_min, g.const("prior_v_max", c.v_max), out="held_speed")
     x = g.op("Sub", x, v_min, out="speed_above_min")
@@ -113,7 +131,8 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
     x = _actor(g, policy, "obs")
     if policy.ff_prior:
         c = policy.prior_f32(prior)
-        x = g.op("Add", x, _prior(g, c, "obs", policy.prior_frames), out="mean_with_prior")
+        prior_x = _prior(g, c, "obs", policy.prior_frames, policy.prior_kp, policy.prior_ref)
+        x = g.op("Add", x, prior_x, out="mean_with_prior")
     x = g.op("Clip", x, g.const("action_lo", -1.0), g.const("action_hi", 1.0), out="clipped")
     g.op("Reshape", x, g.index("flat", [-1]), out="action")
     graph = helper.make_graph(
@@ -135,6 +154,11 @@ def build_model(policy: PolicyRuntime, prior: PriorConstants | None) -> onnx.Mod
         "training": json.dumps(policy.training, sort_keys=True),
         "ff_prior": json.dumps(policy.ff_prior),
         "prior_frames": json.dumps(policy.prior_frames),
+        **(
+            {"prior_kp": json.dumps(policy.prior_kp), "prior_ref": json.dumps(policy.prior_ref)}
+            if policy.prior_kp
+            else {}
+        ),
         "prior": json.dumps(prior.to_dict() if policy.ff_prior else None, sort_keys=True),
         "machine": json.dumps(policy.machine, sort_keys=True),
     }

@@ -133,6 +133,11 @@ def _plant_args(sub) -> None:
     )
     p.add_argument("--history", type=int, help="observation frames (default: the machine's, 30)")
     p.add_argument("--inflow-source", choices=("counter", "vision"), default="counter")
+    p.add_argument(
+        "--obs-imbalance",
+        action="store_true",
+        help="each frame ends with the box slots' balance (for a policy trained with it)",
+    )
     p.add_argument("--no-obs-matching", action="store_true")
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--warmup", type=float, default=60.0)
@@ -207,8 +212,8 @@ def _plant(args) -> int:
     machine = MachineOptions(
         dt=args.dt, warmup_s=args.warmup, history=args.history, gamma_s=args.gamma,
         delta_s=args.delta, obs_matching=not args.no_obs_matching,
-        inflow_source=args.inflow_source, seed=args.seed, fallback=args.fallback,
-        machine=args.machine,
+        inflow_source=args.inflow_source, obs_imbalance=args.obs_imbalance, seed=args.seed,
+        fallback=args.fallback, machine=args.machine,
     )  # fmt: skip
     clock = ClockOptions(args.clock, args.deadline, args.first_deadline, args.limit_accel,
                          args.linger, args.wait_for_controller, args.lease_steps)  # fmt: skip

@@ -62,6 +62,7 @@ class MachineOptions:
             8 on the reference).
         obs_matching: observe the line as predicted for k + gamma + delta.
         inflow_source: ``counter`` or ``vision``.
+        obs_imbalance: each frame ends with the slot balance (a policy trained with it).
         seed: PRNG seed of the reset (as ``eval.run --seed``).
         fallback: the machine's own controller, ``counterff`` or ``baseline``.
         machine: the machine file (a shipped name or a path) the line is built from.
@@ -74,6 +75,7 @@ class MachineOptions:
     delta_s: float | None = None
     obs_matching: bool = True
     inflow_source: str = "counter"
+    obs_imbalance: bool = False
     seed: int = 0
     fallback: str = "counterff"
     machine: str = DEFAULT_MACHINE
@@ -86,6 +88,7 @@ class MachineOptions:
             history=m.history if self.history is None else self.history,
             warmup_s=self.warmup_s,
             inflow_source=self.inflow_source,
+            obs_imbalance=self.obs_imbalance,
         )
         return machine_config(m, cfg)
 
@@ -480,6 +483,8 @@ class Plant:
             deadline_s=self.clock.deadline_s, limit_accel=self.clock.limit_accel,
             a_max=float(p.a_max),
         )  # fmt: skip
+        if o.obs_imbalance:  # rows without the option stay as they were
+            row["obs_imbalance"] = True
         machine = load_machine(o.machine).name
         if machine != DEFAULT_MACHINE:  # the reference's rows stay as they were
             row["machine"] = machine

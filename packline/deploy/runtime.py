@@ -65,15 +65,18 @@ _TAIL = (
 )
 
 
-def feature_names(n_lanes: int) -> tuple[str, ...]:
+def feature_names(n_lanes: int, slot_balance: bool = False) -> tuple[str, ...]:
     """The names of one frame's features on a line of ``n_lanes`` lanes, in order.
 
     ``inflow_laneL`` is lane L's products/min over the inflow window (at the counter
-    or the vision), lane 0 first.
+    or the vision), lane 0 first. With ``slot_balance`` (a policy trained with
+    ``obs_imbalance``) the frame ends with ``slot_balance``: the box slots' balance at k
+    (``packline.slot_balance.imbalance``) over one box's slots, not mapped.
     """
     if isinstance(n_lanes, bool) or not isinstance(n_lanes, int) or n_lanes < 1:
         raise ValueError(f"n_lanes must be a whole number >= 1, got {n_lanes!r}")
-    return (*_HEAD, *(f"inflow_lane{lane}" for lane in range(n_lanes)), *_TAIL)
+    lanes = (f"inflow_lane{lane}" for lane in range(n_lanes))
+    return (*_HEAD, *lanes, *_TAIL, *(("slot_balance",) if slot_balance else ()))
 
 
 FEATURE_NAMES = feature_names(REFERENCE_LANES)  # the reference line's frame
@@ -90,7 +93,8 @@ _CONFIG_FIELDS = frozenset(
     "privileged_critic actor_state ff_prior reward_scale normalize_rewards "
     "clip_per_network normalize_obs obs_clip normalize_advantages log_every "
     "checkpoint_every keep_checkpoints stop_max_s both_stop_prob surge_lo surge_hi "
-    "startup_prob train_traces trace_fraction mu_accel prior_frames env_one_at_a_time".split()
+    "startup_prob train_traces trace_fraction mu_accel prior_frames env_one_at_a_time "
+    "obs_imbalance prior_kp prior_ref".split()
 )
 # The delays of a config without them are its machine file's (PPOConfig.MACHINE_DELAY).
 _CONFIG_DEFAULTS = {
@@ -102,6 +106,9 @@ _CONFIG_DEFAULTS = {
     "actor_state": False,
     "ff_prior": True,
     "prior_frames": 1,
+    "obs_imbalance": False,
+    "prior_kp": 0.0,
+    "prior_ref": 56.0,
     "normalize_obs": True,
     "obs_clip": 10.0,
 }
@@ -127,6 +134,7 @@ class PriorConstants:
             derived from ``n_lanes``.
         n_lanes: product lanes (one inflow feature each, summed by the prior).
         n_layers: layers of a box (a box holds ``n_layers * slots_per_layer``).
+        slot_balance: each frame ends with the slot balance (one feature more).
     """
 
     v_min: float
@@ -138,6 +146,7 @@ class PriorConstants:
     n_features: int | None = None
     n_lanes: int = REFERENCE_LANES
     n_layers: int = REFERENCE_LAYERS
+    slot_balance: bool = False
 
     def __post_init__(self):
         for name in ("v_min", "v_max", "inflow_hi", "box_pitch"):
@@ -147,8 +156,13 @@ class PriorConstants:
             if not math.isfinite(float(value)):
                 raise ValueError(f"PriorConstants.{name} must be finite, got {value!r}")
             object.__setattr__(self, name, float(value))
+        if not isinstance(self.slot_balance, bool):
+            raise ValueError(
+                f"PriorConstants.slot_balance must be a bool, got {self.slot_balance!r}"
+            )
+        fixed = FRAME_FIXED + int(self.slot_balance)
         if self.n_features is None:
-            object.__setattr__(self, "n_features", FRAME_FIXED + self.n_lanes)
+            object.__setattr__(self, "n_features", fixed + self.n_lanes)
         for name in ("slots_per_layer", "history", "n_features", "n_lanes", "n_layers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -158,20 +172,26 @@ class PriorConstants:
             raise ValueError(f"PriorConstants: v_min {self.v_min} exceeds v_max {self.v_max}")
         if self.inflow_hi <= 0 or self.box_pitch <= 0:
             raise ValueError("PriorConstants: inflow_hi and box_pitch must be positive")
-        if self.n_features != FRAME_FIXED + self.n_lanes:
+        if self.n_features != fixed + self.n_lanes:
+            balance = " and the slot balance" if self.slot_balance else ""
             raise ValueError(
-                f"PriorConstants: n_features {self.n_features}, not "
-                f"{FRAME_FIXED + self.n_lanes} ({FRAME_FIXED} and one per lane of {self.n_lanes})"
+                f"PriorConstants: n_features {self.n_features}, not {fixed + self.n_lanes} "
+                f"({FRAME_FIXED} and one per lane of {self.n_lanes}{balance})"
             )
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able dict of every field."""
-        return dataclasses.asdict(self)
+        """JSON-able dict of every field (``slot_balance`` only when set: a frame
+        without it is what every spec held before the option)."""
+        d = dataclasses.asdict(self)
+        if not self.slot_balance:
+            del d["slot_balance"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PriorConstants:
         """Inverse of :meth:`to_dict`. ``n_lanes`` and ``n_layers`` may be absent (a
-        spec published before machines: the reference line's two and two).
+        spec published before machines: the reference line's two and two), and
+        ``slot_balance`` (a spec published before it: none).
 
         Raises:
             ValueError: a key missing or unknown, or a value out of range.
@@ -179,7 +199,7 @@ class PriorConstants:
         if not isinstance(d, dict):
             raise ValueError(f"prior constants must be a dict, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        required = names - {"n_lanes", "n_layers"}
+        required = names - {"n_lanes", "n_layers", "slot_balance"}
         missing, extra = sorted(required - set(d)), sorted(set(d) - names)
         if missing or extra:
             raise ValueError(f"prior constants: missing keys {missing}, unknown keys {extra}")
@@ -200,6 +220,7 @@ class PriorF32:
     box_pitch: np.float32
     n_features: int = N_FEATURES  # features per frame
     n_lanes: int = REFERENCE_LANES  # inflow features, from index 2 of a frame
+    slot_balance: bool = False  # a frame's last feature is the slot balance
 
     @classmethod
     def of(cls, c: PriorConstants) -> PriorF32:
@@ -209,7 +230,7 @@ class PriorF32:
         newest = (c.history - 1) * c.n_features
         return cls(
             newest, c.history, f(c.v_min), f(c.v_max), span, f(c.inflow_hi), slots_per_box,
-            f(c.box_pitch), c.n_features, c.n_lanes,
+            f(c.box_pitch), c.n_features, c.n_lanes, c.slot_balance,
         )  # fmt: skip
 
 
@@ -223,7 +244,9 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-def prior_action(obs: np.ndarray, c: PriorF32, frames: int = 1) -> np.ndarray:
+def prior_action(
+    obs: np.ndarray, c: PriorF32, frames: int = 1, kp: float = 0.0, ref: float = 56.0
+) -> np.ndarray:
     """``packline.env.feed_forward_action`` in numpy float32, in its order of operations.
 
     Args:
@@ -231,18 +254,28 @@ def prior_action(obs: np.ndarray, c: PriorF32, frames: int = 1) -> np.ndarray:
         c: the machine's constants (:meth:`PriorF32.of`).
         frames: the policy's ``prior_frames``: the inflow is averaged over this many
             newest frames (1: the newest frame alone).
+        kp, ref: the policy's ``prior_kp`` and ``prior_ref``: with ``kp`` the speed is
+            less ``kp (balance - ref)`` slots' pitch, the balance the newest frame's
+            last feature (``c.slot_balance`` needed).
 
     Returns:
         float32 [...] the action of the matched speed for the measured inflow.
     """
     if not 1 <= frames <= c.history:
         raise ValueError(f"prior frames must be in [1, history={c.history}], got {frames}")
+    if kp and not c.slot_balance:
+        raise ValueError("a prior with feedback (prior_kp) needs frames with the slot balance")
     framed = obs[..., : c.history * c.n_features].reshape(obs.shape[:-1] + (c.history, -1))
     mean = framed[..., c.history - frames :, 2 : 2 + c.n_lanes].mean(axis=-2, dtype=np.float32)
     total = (mean[..., 0] + _ONE) * _HALF * c.inflow_hi  # products/min, lane 0
     for lane in range(1, c.n_lanes):  # lane by lane, in jnp.sum's order
         total = total + (mean[..., lane] + _ONE) * _HALF * c.inflow_hi
-    speed = _clip(total / _SIXTY / c.slots_per_box * c.box_pitch, c.v_min, c.v_max)
+    speed = total / _SIXTY / c.slots_per_box * c.box_pitch
+    if kp:  # env.feed_forward_action's feedback, in its order
+        balance = framed[..., -1, -1] * c.slots_per_box
+        slow = np.float32(kp) * (balance - np.float32(ref)) * c.box_pitch / c.slots_per_box
+        speed = speed - slow
+    speed = _clip(speed, c.v_min, c.v_max)
     return _TWO * (speed - c.v_min) / c.span - _ONE
 
 
@@ -425,6 +458,8 @@ class PolicyRuntime:
             then needs the machine's :class:`PriorConstants`.
         prior_frames: newest frames the prior's inflow is averaged over (1: the
             newest frame alone).
+        obs_imbalance: each frame ends with the slot balance (``slot_balance``).
+        prior_kp, prior_ref: the prior's feedback on the slot balance (0: none).
         hidden_sizes: MLP widths.
         normalize_obs: whether observations are standardised.
         obs_clip: clip of the standardised observations.
@@ -448,8 +483,13 @@ class PolicyRuntime:
         self.obs_dim = int(layers[0][0].shape[0])
         self.training = {k: config[k] for k in _ENV_KEYS}
         self.training["control_s"] = TRAINED_CONTROL_S
+        self.obs_imbalance = bool(config["obs_imbalance"])
+        if self.obs_imbalance:  # a spec before the option has none: only when set
+            self.training["obs_imbalance"] = True
         self.ff_prior = bool(config["ff_prior"])
         self.prior_frames = int(config["prior_frames"])
+        self.prior_kp = float(config["prior_kp"])
+        self.prior_ref = float(config["prior_ref"])
         self.hidden_sizes = tuple(int(h) for h in config["hidden_sizes"])
         self.normalize_obs = bool(config["normalize_obs"])
         self.obs_clip = np.float32(config["obs_clip"])
@@ -557,6 +597,12 @@ class PolicyRuntime:
                 f"prior constants are for {prior.history} frames of {prior.n_features}; "
                 f"policy {self.path!r} reads {self.obs_dim} inputs"
             )
+        if prior.slot_balance != self.obs_imbalance:
+            raise ValueError(
+                f"prior constants are of frames {'with' if prior.slot_balance else 'without'} "
+                f"the slot balance; policy {self.path!r} was trained "
+                f"{'with' if self.obs_imbalance else 'without'} it (obs_imbalance)"
+            )
         mine = (self.layout["n_lanes"], self.layout["n_layers"])
         if (prior.n_lanes, prior.n_layers) != mine:
             raise ValueError(
@@ -605,7 +651,7 @@ class PolicyRuntime:
         c = self.prior_f32(prior) if self.ff_prior else None
         mean = self.mean(x)
         if c is not None:
-            mean = mean + prior_action(x, c, self.prior_frames)
+            mean = mean + prior_action(x, c, self.prior_frames, self.prior_kp, self.prior_ref)
         return _clip(mean, -_ONE, _ONE)
 
     def act_batch(self, obs: np.ndarray, prior: PriorConstants | None = None) -> np.ndarray:
@@ -654,7 +700,7 @@ class PolicyRuntime:
         """
         if not isinstance(spec, dict):
             raise ValueError(f"observation spec must be a dict, got {type(spec).__name__}")
-        names = list(feature_names(self.layout["n_lanes"]))
+        names = list(feature_names(self.layout["n_lanes"], self.obs_imbalance))
         want = {**self.training, "obs_dim": self.obs_dim, "feature_names": names}
         problems = []
         for key, expected in want.items():
@@ -668,6 +714,11 @@ class PolicyRuntime:
                 if prior.history != self.training["history"]:
                     problems.append(
                         f"prior.history: plant {prior.history}, policy {self.training['history']}"
+                    )
+                if prior.slot_balance != self.obs_imbalance:
+                    problems.append(
+                        f"prior.slot_balance: plant {prior.slot_balance}, "
+                        f"policy {self.obs_imbalance}"
                     )
                 for key in ("n_lanes", "n_layers"):
                     if getattr(prior, key) != self.layout[key]:

@@ -16,9 +16,10 @@ from packline.config import EnvParams
 from packline.deploy.runtime import PriorConstants, feature_names
 
 
-def feature_units(n_lanes: int) -> tuple[str, ...]:
-    """Units of ``feature_names(n_lanes)`` (before the [-1, 1] mapping)."""
-    return ("m/s", "m/s", *("products/min",) * n_lanes, "m", "m", "m", "1", "1", "1")
+def feature_units(n_lanes: int, slot_balance: bool = False) -> tuple[str, ...]:
+    """Units of ``feature_names(n_lanes, slot_balance)`` (before the [-1, 1] mapping)."""
+    balance = ("boxes",) if slot_balance else ()
+    return ("m/s", "m/s", *("products/min",) * n_lanes, "m", "m", "m", "1", "1", "1", *balance)
 
 
 FEATURE_UNITS = feature_units(2)  # the reference line's frame
@@ -45,6 +46,7 @@ def prior_constants(params: EnvParams) -> PriorConstants:
         n_features=int(cfg.n_features),
         n_lanes=int(cfg.n_lanes),
         n_layers=int(cfg.n_layers),
+        slot_balance=bool(cfg.obs_imbalance),
     )
 
 
@@ -69,6 +71,7 @@ def feature_bounds(params: EnvParams) -> tuple[list[float], list[float]]:
         (-1.0, 1.0),
         (-1.0, 1.0),
         (-1.0, 1.0),
+        *[(-1.0, 1.0)] * int(params.cfg.obs_imbalance),  # the slot balance: not mapped
     ]
     return [float(lo) for lo, _ in pairs], [float(hi) for _, hi in pairs]
 
@@ -85,14 +88,17 @@ def observation_spec(params: EnvParams) -> dict[str, Any]:
         control_s, inflow_window_s, inflow_source ("counter" or "vision"),
         obs_matching, counter_lead_s, lo and hi (a float per feature: the mapping
         bounds), missing_value (a missing item's distance feature, with its flag 0) and
-        prior (``PriorConstants.to_dict()``). The layout is published beside it
-        (``packline.machine.Machine.record``, the address space's ``Layout`` nodes).
+        prior (``PriorConstants.to_dict()``); with ``cfg.obs_imbalance`` also
+        ``obs_imbalance`` (true) and the frame's last feature ``slot_balance``. The
+        layout is published beside it (``packline.machine.Machine.record``, the address
+        space's ``Layout`` nodes).
     """
     cfg = params.cfg
     lo, hi = feature_bounds(params)
-    return {
-        "feature_names": list(feature_names(cfg.n_lanes)),
-        "feature_units": list(feature_units(cfg.n_lanes)),
+    balance = bool(cfg.obs_imbalance)
+    spec = {
+        "feature_names": list(feature_names(cfg.n_lanes, balance)),
+        "feature_units": list(feature_units(cfg.n_lanes, balance)),
         "history": int(cfg.history),
         "obs_dim": int(cfg.history) * int(cfg.n_features),
         "gamma_s": float(params.gamma_s),
@@ -107,3 +113,6 @@ def observation_spec(params: EnvParams) -> dict[str, Any]:
         "missing_value": 1.0,
         "prior": prior_constants(params).to_dict(),
     }
+    if balance:  # a spec without the slot balance is what it was before the option
+        spec["obs_imbalance"] = True
+    return spec

@@ -1,6 +1,7 @@
 """The opt-in slot balance and the prior that feeds back on it, as the trainer carries
 them: late options (every earlier file and config unchanged), refused where they cannot
-work, recorded in the policy file and acted on by ``Policy.act`` as the rollout does."""
+work, recorded in the policy file and acted on by ``Policy.act`` as the rollout does, and
+by the numpy runtime and the ONNX export as ``Policy.act`` does."""
 
 from __future__ import annotations
 
@@ -67,7 +68,67 @@ def test_the_policy_acts_around_the_feedback_prior_as_the_rollout(tmp_path):
     assert np.asarray(mean) == pytest.approx(np.asarray(without.act(obs, p) - plain), abs=1e-6)
 
 
-def test_the_numpy_runtime_refuses_a_file_with_the_balance(tmp_path):
-    *_, path = _untrained(tmp_path, **FEEDBACK)
-    with pytest.raises(ValueError, match="obs_imbalance"):
-        PolicyRuntime.load(path)
+def test_the_numpy_runtime_refuses_prior_constants_without_the_balance(tmp_path):
+    from packline.deploy.spec import prior_constants
+
+    _, p, actor, path = _untrained(tmp_path, **FEEDBACK)
+    runtime = PolicyRuntime.load(path)
+    assert (runtime.obs_imbalance, runtime.prior_kp, runtime.prior_ref) == (True, 0.005, 56.0)
+    assert runtime.training["obs_imbalance"] is True
+    plain = prior_constants(env.make_params(history=2))
+    with pytest.raises(ValueError, match="prior constants are for 2 frames of 10"):
+        runtime.act(np.zeros(actor, np.float32), plain)
+    with pytest.raises(ValueError, match="needs frames with the slot balance"):
+        from packline.deploy.runtime import PriorF32, prior_action
+
+        prior_action(np.zeros((1, 20), np.float32), PriorF32.of(plain), 1, 0.005)
+    ok = prior_constants(p)
+    assert ok.slot_balance and "slot_balance" not in plain.to_dict()
+    assert np.isfinite(runtime.act(np.zeros(actor, np.float32), ok))
+
+
+def _line_observations(p, n: int) -> np.ndarray:
+    """``n`` observations of a line with the slot balance, ``counterff:fb`` driving it
+    (its balance moves over the feedback's range), float32 [n, D]."""
+    from packline import engineered
+
+    fb = engineered.feedback(kp=0.005, ref=56.0, tau_s=3.0)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0), p)
+    step, act = jax.jit(env.step), jax.jit(fb)
+    out = []
+    for _ in range(n):
+        state, *_ = step(state, act(state, p), p)
+        out.append(np.asarray(env.observe(state, p)))
+    return np.stack(out)
+
+
+def test_the_numpy_runtime_and_the_onnx_export_act_as_the_policy(tmp_path):
+    """A feedback-prior policy (history 30, five prior frames): ``Policy.act``, the numpy
+    runtime and onnxruntime agree within 1e-5 on a line's observations, and the plant's
+    spec with the balance is the one the runtime asks for (the default spec is refused)."""
+    import onnxruntime as ort
+
+    from packline.deploy.spec import observation_spec, prior_constants
+    from train.export import default_prior, export_onnx
+
+    config = PPOConfig(hidden_sizes=(8,), **FEEDBACK)
+    p = env.make_params(**config.env_kwargs, warmup_s=30.0)
+    actor, full = ppo.input_dims(env, p, config)
+    net = ppo.make_network(config, actor)
+    params = networks.init_params(net, jax.random.PRNGKey(1), full)
+    path = save_policy(str(tmp_path / "fb.msgpack"), params, init_norm(full), config)
+    obs = _line_observations(p, 40)
+    want = np.asarray(load_policy(path).act(jnp.asarray(obs), p))
+    runtime = PolicyRuntime.load(path)
+    prior = prior_constants(p)
+    assert prior.slot_balance and prior == default_prior(runtime)
+    assert np.max(np.abs(runtime.act_batch(obs, prior) - want)) <= 1e-5
+    balance = obs[:, -1] * float(p.box_capacity_products)
+    assert np.ptp(balance) > 1.0  # the feedback has something to act on
+    session = ort.InferenceSession(str(export_onnx(path, tmp_path / "fb.onnx")))
+    assert np.max(np.abs(session.run(None, {"obs": obs})[0] - want)) <= 1e-5
+    spec = observation_spec(p)
+    assert spec["feature_names"][-1] == "slot_balance" and spec["obs_imbalance"] is True
+    runtime.check_spec(spec)
+    with pytest.raises(ValueError, match="slot_balance"):
+        runtime.check_spec(observation_spec(env.make_params()))

@@ -129,3 +129,29 @@ def test_a_bad_machine_ends_the_plant_with_its_message(capsys, tmp_path):
                    .replace("pitch_m = 0.30", "pitch_mm = 300"))  # fmt: skip
     assert cli.main(["plant", "--suite", "validation", "--machine", str(bad)]) == 2
     assert "boxes.pitch_mm: wrong unit" in capsys.readouterr().err
+
+
+def test_a_plant_with_the_slot_balance_publishes_it_and_its_flag():
+    """``--obs-imbalance``: eleven features a frame, the last the slot balance (unmapped:
+    bounds -1, 1), the spec's flag and the prior's, each a typed node; the default plant's
+    spec has neither (what it published before the option)."""
+    from packline.deploy.plant import MachineOptions
+
+    options = MachineOptions(obs_imbalance=True)
+    assert options.config().n_features == 11
+    spec = dspec.observation_spec(env.make_params(cfg=options.config(), **options.overrides()))
+    got = {d.path: (d.vtype, d.length, v) for d, v in asp.spec_variables(spec)}
+    base = "Control/ObservationSpec/"
+    assert (
+        got[base + "FeatureNames"][1] == 11 and got[base + "FeatureNames"][2][-1] == "slot_balance"
+    )
+    assert got[base + "FeatureUnits"][2][-1] == "boxes"
+    assert got[base + "Lo"][2][-1] == -1.0 and got[base + "Hi"][2][-1] == 1.0
+    assert got[base + "ObsImbalance"] == (VT.Boolean, None, True)
+    assert got[base + "Prior/SlotBalance"] == (VT.Boolean, None, True)
+    assert got[base + "ObsDim"][2] == 330
+    plain = dspec.observation_spec(env.make_params())
+    assert "obs_imbalance" not in plain and "slot_balance" not in plain["prior"]
+    args = cli.parser().parse_args(["plant", "--suite", "validation", "--obs-imbalance"])
+    assert args.obs_imbalance is True
+    assert cli.parser().parse_args(["plant", "--suite", "validation"]).obs_imbalance is False
