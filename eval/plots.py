@@ -390,7 +390,18 @@ def feature_response(policy, obs: np.ndarray, params, points: int = 41) -> Respo
 
     Returns:
         The :class:`Response` of the I observations.
+
+    Raises:
+        ValueError: a frame other than the reference's ten features (another layout, or
+            the slot balance), or a prior with feedback.
     """
+    kp = getattr(policy, "prior_kp", 0.0)
+    if params.cfg.n_features != len(FEATURES) or kp:
+        raise ValueError(
+            f"feature_response sweeps the reference's frame of {len(FEATURES)} features "
+            f"around the matched-speed prior; this line's frame has {params.cfg.n_features}"
+            + (" and the policy's prior feeds back on the slot balance" if kp else "")
+        )
     obs = np.asarray(obs, np.float32)
     values = sweep_values(points)
     h, nf = params.cfg.history, len(FEATURES)

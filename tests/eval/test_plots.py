@@ -150,3 +150,11 @@ def test_feature_response_sets_one_feature():
         assert np.ptp(resp.prior[:, 2]) < 0.05
     assert np.all(np.ptp(resp.prior[:, [0, 1, 4, 5, 6, 7, 8, 9]], axis=-1) == 0)
     assert np.allclose(resp.recorded[:, 2], 0.0) and np.allclose(resp.recorded[:, 5], obs[:, 295])
+
+
+def test_feature_response_refuses_a_frame_it_does_not_sweep():
+    from packline import env as packline_env
+
+    p = packline_env.make_params(obs_imbalance=True)
+    with pytest.raises(ValueError, match="this line's frame has 11"):
+        plots.feature_response(None, np.zeros((1, 330), np.float32), p)
