@@ -101,7 +101,8 @@ def _warm_speeds(params: EnvParams) -> tuple[float, float]:
 
 
 def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
-    """True bounds of the flat observation, [-1, 1] widened where a feature can exceed.
+    """True bounds of the flat observation, [-1, 1] widened where a feature can exceed
+    (the slot balance of ``cfg.obs_imbalance``, not mapped, has none).
 
     Args:
         params: machine parameters (a replayed trace included).
@@ -118,6 +119,8 @@ def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
     low[0:2] = min(-1.0, 2.0 * (w_lo - v_min) / span - 1.0)
     high[0:2] = max(1.0, 2.0 * (w_hi - v_min) / span - 1.0)
     high[2 : 2 + n_lanes] = max(1.0, _inflow_high(params))
+    if params.cfg.obs_imbalance:  # the slot balance in boxes: not mapped, unbounded
+        low[-1], high[-1] = -np.inf, np.inf
     tile = (params.cfg.history,)
     return np.tile(low, tile).astype(np.float32), np.tile(high, tile).astype(np.float32)
 

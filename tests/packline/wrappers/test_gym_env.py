@@ -178,3 +178,11 @@ def test_dense_trace_widens_inflow_bounds():
 def test_import_packline_needs_no_gymnasium():
     code = "import sys, packline, packline.env; assert 'gymnasium' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_slot_balance_has_no_bounds():
+    from packline import env as line_env
+
+    low, high = observation_bounds(line_env.make_params(obs_imbalance=True, history=3))
+    assert low.shape == (33,) and np.isinf(low[10::11]).all() and np.isinf(high[10::11]).all()
+    assert np.isfinite(np.delete(low, [10, 21, 32])).all()
