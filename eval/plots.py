@@ -395,12 +395,15 @@ def feature_response(policy, obs: np.ndarray, params, points: int = 41) -> Respo
         ValueError: a frame other than the reference's ten features (another layout, or
             the slot balance), or a prior with feedback.
     """
-    kp = getattr(policy, "prior_kp", 0.0)
-    if params.cfg.n_features != len(FEATURES) or kp:
+    if params.cfg.n_features != len(FEATURES):
         raise ValueError(
-            f"feature_response sweeps the reference's frame of {len(FEATURES)} features "
-            f"around the matched-speed prior; this line's frame has {params.cfg.n_features}"
-            + (" and the policy's prior feeds back on the slot balance" if kp else "")
+            f"feature_response sweeps the reference's frame of {len(FEATURES)} features; "
+            f"this line's frame has {params.cfg.n_features}"
+        )
+    if policy.prior_kp:
+        raise ValueError(
+            "feature_response sweeps around the matched-speed prior; this policy's prior "
+            "feeds back on the slot balance"
         )
     obs = np.asarray(obs, np.float32)
     values = sweep_values(points)

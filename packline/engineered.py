@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from packline import delays
 from packline import slot_balance as sb
 from packline.config import EnvParams, matched_speed
-from packline.env import EnvState, clipped_action_of_speed
+from packline.env import EnvState, clipped_action_of_speed, slot_balance
 from packline.timing import ticks
 
 
@@ -97,12 +97,7 @@ def usable_free_slots(state: EnvState, params: EnvParams) -> jnp.ndarray:
     return sb.usable_free_slots(state.boxes, state.travel, params)
 
 
-def imbalance(state: EnvState, params: EnvParams) -> jnp.ndarray:
-    """:func:`packline.slot_balance.imbalance` of the line at k (float32 [], products):
-    usable free slots against the products known for them."""
-    return sb.imbalance(
-        state.boxes, state.travel, state.counts, state.inflow.infeed, state.products, params
-    )
+imbalance = slot_balance  # what counterff:fb feeds back on (packline.env.slot_balance)
 
 
 def feedback(

@@ -269,13 +269,19 @@ def advance(state: EnvState, speed, params: EnvParams, tk: Ticks):
     return state.replace(history=ob.push(state.history, fr)), table, log
 
 
+def slot_balance(state: EnvState, params: EnvParams) -> jnp.ndarray:
+    """:func:`packline.slot_balance.imbalance` of the line at k (float32 [], products):
+    usable free slots against the products known for them."""
+    return sb.imbalance(
+        state.boxes, state.travel, state.counts, state.inflow.infeed, state.products, params
+    )
+
+
 def _balance(state: EnvState, params: EnvParams) -> jnp.ndarray:
     """The slot balance the frame reads with ``cfg.obs_imbalance`` (float32 [])."""
     if not params.cfg.obs_imbalance:
         return jnp.float32(0.0)
-    return sb.imbalance(
-        state.boxes, state.travel, state.counts, state.inflow.infeed, state.products, params
-    )
+    return slot_balance(state, params)
 
 
 def inflow_buckets(state: EnvState, params: EnvParams) -> jnp.ndarray:

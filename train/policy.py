@@ -129,8 +129,9 @@ class Policy:
         if self.ff_prior:
             from packline.env import feed_forward_action  # the one env with a prior
 
-            feedback = (self.prior_kp, self.prior_ref) if self.prior_kp else ()
-            mean = mean + feed_forward_action(raw, env_params, self.prior_frames, *feedback)
+            mean = mean + feed_forward_action(
+                raw, env_params, self.prior_frames, self.prior_kp, self.prior_ref
+            )
         return networks.deterministic_action(mean).astype(jnp.float32)
 
 

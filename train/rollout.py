@@ -267,7 +267,7 @@ def prior_action(raw_obs: jnp.ndarray, env, env_params, config) -> jnp.ndarray:
     `config.ff_prior`, else the env's `feed_forward_action` of the raw input)."""
     if not config.ff_prior:
         return jnp.zeros(raw_obs.shape[:-1], jnp.float32)
-    if config.prior_kp:
+    if config.prior_kp:  # an env's feed_forward_action need not take a feedback
         act = env.feed_forward_action(
             raw_obs, env_params, config.prior_frames, config.prior_kp, config.prior_ref
         )
