@@ -19,6 +19,7 @@ names the sets too.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -46,6 +47,16 @@ def load_set(name: str) -> list:
     return replay.load_traces(sorted(folder.glob("unseen_*.csv")))
 
 
+def cache_key(controller: str, spec_name: str, warmups: str, sets) -> str:
+    """The cache file's name: a policy's key holds its file's digest, so a re-shipped
+    ``rl`` (or a retrained ``rl:FILE``) is run again, never read from the earlier file's."""
+    key = f"{spec_name.replace('/', '_')}_{warmups}_{'+'.join(sets)}"
+    if controller == "rl" or controller.startswith("rl:"):
+        path = ec.shipped_policy_path() if controller == "rl" else Path(controller[3:])
+        key += "_" + hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    return key
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--controller", nargs="+", default=list(CONTROLLERS))
@@ -59,8 +70,9 @@ def main(argv=None) -> int:
     opts = replay.ReplayOptions(progress=False)
     points = [{"warmup_s": w} for w in warmups]
     per_set = {name: [] for name in sets}
-    for spec in [ec.parse(c) for c in args.controller]:
-        key = f"{spec.name.replace('/', '_')}_{args.warmups}_{'+'.join(args.sets)}"
+    for c in args.controller:
+        spec = ec.parse(c)
+        key = cache_key(c, spec.name, args.warmups, args.sets)
         cache = ROOT / "runs" / "front_cache" / f"{key}.json"
         if cache.is_file():  # this controller's rows of an earlier run of this script
             done = json.loads(cache.read_text())
