@@ -50,7 +50,21 @@ def plant_argv(args, endpoint: str, creds: local.Credentials, log: Path) -> list
             "--machine", args.machine]  # fmt: skip
     if args.live_port is not None:
         argv += ["--live-port", str(args.live_port)]
+    argv += plant_frame_flags(args.training)
     return argv + (["--trace", *args.trace] if args.trace else ["--suite", args.suite])
+
+
+def plant_frame_flags(training: dict) -> list[str]:
+    """The plant's flags that make its observation the policy's (``PolicyRuntime.training``):
+    the delays, the history, the matching, the inflow source and the slot balance."""
+    flags = ["--gamma", str(training["gamma_s"]), "--delta", str(training["delta_s"]),
+             "--history", str(training["history"]),
+             "--inflow-source", training["inflow_source"]]  # fmt: skip
+    if not training["obs_matching"]:
+        flags.append("--no-obs-matching")
+    if training.get("obs_imbalance", False):
+        flags.append("--obs-imbalance")
+    return flags
 
 
 # Who the checks connect as: (name, role); each gets its own random password.
@@ -217,9 +231,15 @@ def commission_table(rows: list[dict]) -> str:
 
 
 def compare(rows: list[dict], reference: dict) -> tuple[str, bool]:
-    """Boxes equal and lost products within 1 per trace, against an ``eval.run --json``."""
+    """Per trace against an ``eval.run --json``: the same boxes entered, empty and
+    partly filled boxes, boxes out within 1 and lost products within 1.
+
+    The numpy runtime's actions differ from JAX's in the last float32 bits (3e-6 at
+    most on the validation set), so a full box at the checkout's edge at the last tick
+    may have left in one run and not yet in the other (scenario_1, 2026-12-25).
+    """
     ref = {r["name"]: r for r in reference["scenarios"]}
-    keys = ("boxes_out", "lost_empty_boxes", "lost_partial_boxes")
+    keys = ("boxes_entered", "lost_empty_boxes", "lost_partial_boxes")
     head = ["scenario", "boxes out", "ref", "empty+partial", "ref", "lost", "ref", "ok"]
     lines, all_ok = [], True
     for r in rows:
@@ -228,7 +248,8 @@ def compare(rows: list[dict], reference: dict) -> tuple[str, bool]:
             lines.append([r["name"], *["n/a"] * 6, "x"])
             all_ok = False
             continue
-        ok = all(r[k] == e[k] for k in keys) and abs(r["products_lost"] - e["products_lost"]) <= 1
+        ok = all(r[k] == e[k] for k in keys) and abs(r["boxes_out"] - e["boxes_out"]) <= 1
+        ok &= abs(r["products_lost"] - e["products_lost"]) <= 1
         all_ok &= ok
         lines.append([
             r["name"], r["boxes_out"], e["boxes_out"],
@@ -263,7 +284,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def resolve(args) -> None:
-    """Checks ``--machine`` and fills in its name and, without ``--policy``, its policy.
+    """Checks ``--machine`` and fills in its name, without ``--policy`` its policy, and
+    the policy's env options (``args.training``: the plant serves that observation).
 
     Raises:
         ValueError: a bad machine file, a machine without a shipped policy, or a policy
@@ -277,7 +299,9 @@ def resolve(args) -> None:
     args.machine_name = m.name
     if args.policy is None:
         args.policy = str(require_shipped_policy(m.name, "--policy"))
-    PolicyRuntime.load(args.policy).check_layout(m.record())
+    runtime = PolicyRuntime.load(args.policy)
+    runtime.check_layout(m.record())
+    args.training = runtime.training
 
 
 def main(argv=None) -> int:

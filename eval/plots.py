@@ -59,6 +59,17 @@ FEATURES = (
     "2nd product present",
 )
 FLAGS = frozenset(range(7, 10))  # presence flags: 0 or 1, the others in [-1, 1]
+# The frame's last entry on a line with ``obs_imbalance`` (the shipped policy's since
+# 2026-12-25): the box slots' balance over one box's slots, not mapped; swept over
+# BALANCE_BOXES (the steady line's balance is about 54 products, 4.5 boxes).
+BALANCE = "slot balance [boxes]"
+BALANCE_BOXES = (2.5, 6.5)
+
+
+def feature_labels(params) -> tuple[str, ...]:
+    """The names of one frame's features on a line of the reference's layout."""
+    return FEATURES + ((BALANCE,) if params.cfg.obs_imbalance else ())
+
 
 # (log key, label, marker, line style) of the loss panels.
 _LOSSES = (
@@ -288,16 +299,17 @@ class Response:
     """A policy's commanded speed with one feature of a recorded observation swept.
 
     Attributes:
-        values: float [F, V] the swept values of each of the F = 10 features
-            (the presence flags over [0, 1], the others over [-1, 1]).
+        values: float [F, V] the swept values of each of the F features (10; 11 with
+            the slot balance): the presence flags over [0, 1], the slot balance over
+            ``BALANCE_BOXES``, the others over [-1, 1].
         newest: float [I, F, V] speed [m/s] with the feature of the newest frame set.
         every: float [I, F, V] speed with the feature of every frame of the history set.
         recorded: float [I, F] each feature's value in the newest recorded frame.
         chosen: float [I] the speed the policy commanded for the recorded observation.
-        prior: float [I, F, V] the feed-forward of the counted inflow for the
-            newest-frame sweep (``packline.env.feed_forward_action`` over the
-            policy's ``prior_frames``; the prior an ``ff_prior`` policy acts
-            around): flat but for the two inflow features.
+        prior: float [I, F, V] the policy's prior for the newest-frame sweep
+            (``packline.env.feed_forward_action`` over its ``prior_frames``, with its
+            feedback on the slot balance where it has one; the prior an ``ff_prior``
+            policy acts around): flat but for the inflow features and the balance.
     """
 
     values: np.ndarray
@@ -349,16 +361,18 @@ def record_observations(
     return np.asarray(obs), params, int(lost)
 
 
-def sweep_values(points: int = 41) -> np.ndarray:
-    """The values each feature is swept over, float [10, points]."""
+def sweep_values(points: int = 41, balance: bool = False) -> np.ndarray:
+    """The values each feature is swept over, float [F, points] (F = 10, 11 with the
+    slot balance, swept over ``BALANCE_BOXES``)."""
     full, flag = np.linspace(-1.0, 1.0, points), np.linspace(0.0, 1.0, points)
-    return np.stack([flag if f in FLAGS else full for f in range(len(FEATURES))])
+    rows = [flag if f in FLAGS else full for f in range(len(FEATURES))]
+    return np.stack(rows + ([np.linspace(*BALANCE_BOXES, points)] if balance else []))
 
 
 def _sweep(policy, obs, values, params):
     """Speeds [3, I, F, V] (newest frame set, every frame set, the newest's feed-forward)
     and [I] (as recorded)."""
-    n_obs, nf, h = obs.shape[0], len(FEATURES), params.cfg.history
+    n_obs, nf, h = obs.shape[0], params.cfg.n_features, params.cfg.history
     points = values.shape[1]
     base = jnp.broadcast_to(obs[:, None, None, :], (n_obs, nf, points, obs.shape[1]))
     frames = base[..., : h * nf].reshape(n_obs, nf, points, h, nf)
@@ -374,7 +388,10 @@ def _sweep(policy, obs, values, params):
         return env.speed_of_action(action, params)
 
     one, every = swept(feature & newest), swept(feature)
-    prior = speed(env.feed_forward_action(one, params, policy.prior_frames))
+    ff = env.feed_forward_action(
+        one, params, policy.prior_frames, policy.prior_kp, policy.prior_ref
+    )
+    prior = speed(ff)
     out = jnp.stack([speed(policy.act(one, params)), speed(policy.act(every, params)), prior])
     return out, speed(policy.act(obs, params))
 
@@ -392,22 +409,18 @@ def feature_response(policy, obs: np.ndarray, params, points: int = 41) -> Respo
         The :class:`Response` of the I observations.
 
     Raises:
-        ValueError: a frame other than the reference's ten features (another layout, or
-            the slot balance), or a prior with feedback.
+        ValueError: a frame of another layout than the reference's (ten features, and
+            the slot balance where the line has it).
     """
-    if params.cfg.n_features != len(FEATURES):
+    names = feature_labels(params)
+    if params.cfg.n_features != len(names):
         raise ValueError(
-            f"feature_response sweeps the reference's frame of {len(FEATURES)} features; "
+            f"feature_response sweeps the reference's frame of {len(names)} features; "
             f"this line's frame has {params.cfg.n_features}"
         )
-    if policy.prior_kp:
-        raise ValueError(
-            "feature_response sweeps around the matched-speed prior; this policy's prior "
-            "feeds back on the slot balance"
-        )
     obs = np.asarray(obs, np.float32)
-    values = sweep_values(points)
-    h, nf = params.cfg.history, len(FEATURES)
+    values = sweep_values(points, params.cfg.obs_imbalance)
+    h, nf = params.cfg.history, len(names)
     swept, chosen = jax.jit(_sweep)(policy, obs, values.astype(np.float32), params)
     swept = np.asarray(swept)
     recorded = obs[:, (h - 1) * nf : h * nf]
@@ -431,8 +444,13 @@ def response_plot(resp: Response, instants: Sequence[int], path: str | Path) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 5, figsize=(16, 6.5), sharey=True)
-    for f, ax in enumerate(axes.flat):
+    nf = resp.values.shape[0]
+    names = FEATURES + (BALANCE,) * (nf - len(FEATURES))
+    cols = -(-nf // 2)
+    fig, axes = plt.subplots(2, cols, figsize=(3.2 * cols, 6.5), sharey=True)
+    for ax in axes.flat[nf:]:
+        ax.set_visible(False)
+    for f, ax in enumerate(axes.flat[:nf]):
         for i, k in enumerate(instants):
             color = f"C{i}"
             ax.plot(resp.values[f], resp.newest[i, f], color=color, lw=1.2, label=f"t = {k} s")
@@ -440,14 +458,14 @@ def response_plot(resp: Response, instants: Sequence[int], path: str | Path) -> 
             ax.plot(resp.recorded[i, f], resp.chosen[i], "o", color=color, ms=5)
             if np.ptp(resp.prior[i, f]) > 1e-6:  # the feed-forward reads this feature
                 ax.plot(resp.values[f], resp.prior[i, f], color=color, lw=0.8, ls=":")
-        ax.set_title(f"{f}: {FEATURES[f]}", fontsize=9)
+        ax.set_title(f"{f}: {names[f]}", fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes[:, 0]:
         ax.set_ylabel("commanded v_B [m/s]")
     axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle(
         "commanded speed, one feature swept: solid = newest frame, dashed = every frame, "
-        "dotted = feed-forward of the newest frame's inflow"
+        "dotted = the policy's prior (feed-forward of the newest frame's inflow)"
     )
     fig.tight_layout()
     path = Path(path)

@@ -113,8 +113,9 @@ _HELP = {
     "num_envs": "parallel lines",
     "env_one_at_a_time": "the rollout steps each line in the one-line program (a lax.map: "
     "single-kernel ticks with idle stages skipped; faster) where it vmaps them; the policy "
-    "stays batched. Not the default: a rare tick rounds otherwise (measured: one line in "
-    "256 booked otherwise at step 486), so the same seed trains another file",
+    "stays batched. The default since 2026-12-25; a rare tick rounds otherwise than "
+    "vmapped (measured: one line in 256 booked otherwise at step 486), so the same seed "
+    "trains another file with --no-env-one-at-a-time",
     "rollout_len": "env steps per line per update",
     "num_minibatches": "minibatches per epoch",
     "update_epochs": "PPO epochs per update",
@@ -140,11 +141,11 @@ _HELP = {
     "(packline: the matched speed of the measured inflow) plus the MLP's output",
     "obs_imbalance": "each observation frame ends with the box slots' balance (usable free "
     "slots against the products known for them, packline.slot_balance; what counterff:fb "
-    "feeds back on): not the spec's observation; a plant publishes it with python -m "
-    "packline.deploy plant --obs-imbalance",
+    "feeds back on): not the spec's observation (the default since 2026-12-25; a plant "
+    "publishes it with python -m packline.deploy plant --obs-imbalance)",
     "prior_kp": "with --ff-prior and --obs-imbalance: the prior is counterff:fb's speed, the "
     "matched speed less prior_kp x (balance - prior_ref) x a slot's pitch (1/s; 0: the "
-    "matched speed alone; counterff:fb's preset: 0.005)",
+    "matched speed alone, as before 2026-12-25; give 0 with --no-obs-imbalance)",
     "prior_ref": "the slot balance the prior's feedback holds (products; counterff:fb's "
     "preset: 56)",
     "prior_frames": "with --ff-prior: the prior's inflow is averaged over this many newest "
@@ -189,7 +190,8 @@ class PPOConfig:
         num_envs: parallel environments N.
         env_one_at_a_time: the rollout's env steps each line in the one-line program
             (``train.rollout.step_lines``), not vmapped: faster, and the same bits on
-            most steps but not all (a late option, off and left out of `to_dict`).
+            most steps but not all (a late option, left out of `to_dict` when off; on
+            by default since 2026-12-25).
         rollout_len: time steps T per environment per update (batch = N * T).
         num_minibatches, update_epochs: SGD structure of one update.
         lr, lr_end_frac, adam_eps: Adam with a linear decay from lr to
@@ -211,13 +213,15 @@ class PPOConfig:
             (mean near 0) starts as that feed-forward; the env receives
             clip(prior + sample, -1, 1).
         prior_frames: the prior's inflow is the mean of the newest ``prior_frames``
-            frames of the observation's history (1, the default: the newest frame
-            alone; a late option, left out of `to_dict` at 1).
+            frames of the observation's history (5 by default since 2026-12-22; a late
+            option, left out of `to_dict` at 1, the newest frame alone).
         obs_imbalance: each frame ends with the box slots' balance
-            (``EnvConfig.obs_imbalance``; a late option, off and left out of `to_dict`).
+            (``EnvConfig.obs_imbalance``; on by default since 2026-12-25, a late
+            option left out of `to_dict` when off).
         prior_kp, prior_ref: with ``ff_prior`` and ``obs_imbalance``, the prior is
             ``counterff:fb``'s speed without its filter: the matched speed less
-            ``prior_kp x (balance - prior_ref)`` slots' pitch (late options; 0: off).
+            ``prior_kp x (balance - prior_ref)`` slots' pitch (late options; 0: off;
+            0.005 and 56 by default since 2026-12-25; with ``ff_prior`` off, no prior).
         init_log_std: initial state-independent log std of the policy.
         reward_scale: reward multiplier applied before GAE.
         normalize_rewards: divide (scaled) rewards by the running std of the
@@ -239,9 +243,10 @@ class PPOConfig:
     inflow_source: str = "counter"
     episode_s: float = 1800.0
     event_prob: float = 0.5
-    # The scenario mix and the reward of the default policy (2026-12-22,
-    # results/stops_study.md, recipe G): stops and start-ups in training, a partly
-    # filled box weighing 15 lost products and a speed change twice the paper's.
+    # The scenario mix of the default policy (2026-12-22, results/stops_study.md, recipe
+    # G): stops and start-ups in training. Its reward since 2026-12-25 (issue 40's tenth
+    # attempt, docs/results.md): an empty box weighing 7 lost products, a partly filled
+    # one 20, and a speed change twice the paper's.
     stop_prob: float = 0.25
     stop_max_s: float = 20.0
     both_stop_prob: float = 0.25
@@ -252,18 +257,18 @@ class PPOConfig:
     trace_fraction: float = 0.0
     dt: float = 0.05
     mu_prod: float = 1.0
-    mu_box: float = 5.0
-    mu_partial: float = 15.0
+    mu_box: float = 7.0
+    mu_partial: float = 20.0
     zeta: float = 10.0
     mu_accel: float = 0.0
     # Run.
     seed: int = 0
     num_envs: int = 256
-    env_one_at_a_time: bool = False
+    env_one_at_a_time: bool = True
     rollout_len: int = 64
     num_minibatches: int = 8
     update_epochs: int = 4
-    total_env_steps: int = 10_000_000
+    total_env_steps: int = 20_000_000
     # Optimiser.
     lr: float = 3e-4
     lr_end_frac: float = 0.0
@@ -282,8 +287,10 @@ class PPOConfig:
     actor_state: bool = False
     ff_prior: bool = True
     prior_frames: int = 5
-    obs_imbalance: bool = False
-    prior_kp: float = 0.0
+    # Since 2026-12-25 (issue 40): the frame ends with the slot balance and the prior is
+    # counterff:fb's target, trained 20 M steps one line at a time.
+    obs_imbalance: bool = True
+    prior_kp: float = 0.005
     prior_ref: float = 56.0
     # Pre-processing.
     reward_scale: float = 1.0
@@ -325,10 +332,10 @@ class PPOConfig:
                 f"prior_frames must be in [1, history={self.history}], got "
                 f"{self.prior_frames} (--prior-frames: the frames the ff_prior averages)"
             )
-        if self.prior_kp != 0.0 and not (self.ff_prior and self.obs_imbalance):
+        if self.ff_prior and self.prior_kp != 0.0 and not self.obs_imbalance:
             raise ValueError(
-                f"prior_kp={self.prior_kp} needs ff_prior and obs_imbalance (the prior's "
-                "feedback reads the observation's slot balance)"
+                f"prior_kp={self.prior_kp} needs obs_imbalance (the prior's feedback reads "
+                "the observation's slot balance): give --prior-kp 0 with --no-obs-imbalance"
             )
         for name in ("num_envs", "rollout_len", "num_minibatches", "update_epochs", "log_every"):
             if getattr(self, name) < 1:

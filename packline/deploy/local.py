@@ -152,7 +152,8 @@ def round_trip_ms(n_steps: int = 200, policy: str | os.PathLike | None = None,
     a subprocess; the round trip of step k runs from the plant publishing k to its
     accepting the command for k. The first 5 steps (connection warm-up) are left out.
     ``line`` reuses a compiled :class:`~packline.deploy.plant.Line` of the reference
-    machine whose capacity holds the trace; None makes one (about 30 s of compiling).
+    machine whose capacity holds the trace and whose frame is the policy's; None makes
+    one (``MachineOptions.for_policy``; about 30 s of compiling).
 
     Returns:
         ``{"n", "median", "p99", "max", "target_median", "target_p99"}`` (ms).
@@ -162,6 +163,7 @@ def round_trip_ms(n_steps: int = 200, policy: str | os.PathLike | None = None,
     from packline import trace_scenario as ts
     from packline import traces as tr
     from packline.deploy.plant import ClockOptions, Line, MachineOptions, Plant
+    from packline.deploy.runtime import PolicyRuntime
     from packline.deploy.server import Security
 
     policy = policy or shipped_policy()
@@ -171,7 +173,8 @@ def round_trip_ms(n_steps: int = 200, policy: str | os.PathLike | None = None,
         creds = make_credentials(base / "creds")
         if line is None:
             longest = int(np.bincount(trace.lanes).max())  # the busiest lane's products
-            line = Line(MachineOptions(), ts.trace_capacity(longest))
+            options = MachineOptions.for_policy(PolicyRuntime.load(policy).training)
+            line = Line(options, ts.trace_capacity(longest))
         endpoint = f"opc.tcp://127.0.0.1:{free_port()}"
         cert = sec.make_certificate(creds.cert_dir, "plant", sec.APP_URI_PLANT, True)
         security = Security(sec.read_users(creds.users), cert)

@@ -80,6 +80,25 @@ class MachineOptions:
     fallback: str = "counterff"
     machine: str = DEFAULT_MACHINE
 
+    @classmethod
+    def for_policy(cls, training: dict, **options) -> MachineOptions:
+        """The plant a policy checks its spec against (``PolicyRuntime.training``).
+
+        Args:
+            training: the policy's env options (``PolicyRuntime.training``: delays,
+                history, matching, inflow source and, when set, ``obs_imbalance``).
+            **options: the other fields (``machine``, ``seed``, ``fallback``, ...).
+        """
+        return cls(
+            history=int(training["history"]),
+            gamma_s=float(training["gamma_s"]),
+            delta_s=float(training["delta_s"]),
+            obs_matching=bool(training["obs_matching"]),
+            inflow_source=str(training["inflow_source"]),
+            obs_imbalance=bool(training.get("obs_imbalance", False)),
+            **options,
+        )
+
     def config(self) -> EnvConfig:
         """The machine's static configuration with these options' tick, history, warm-up."""
         m = load_machine(self.machine)

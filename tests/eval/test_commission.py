@@ -10,16 +10,19 @@ from packline.deploy import local
 from packline.machine import MACHINES_DIR
 
 
-def _row(name, boxes=30, empty=0, partial=0, lost=1):
-    return dict(name=name, boxes_out=boxes, lost_empty_boxes=empty,
+def _row(name, boxes=30, empty=0, partial=0, lost=1, entered=32):
+    return dict(name=name, boxes_out=boxes, boxes_entered=entered, lost_empty_boxes=empty,
                 lost_partial_boxes=partial, products_lost=lost)  # fmt: skip
 
 
 def test_compare_wants_equal_boxes_and_lost_within_one():
+    """A box at the checkout's edge at the last tick may be out in one run only."""
     ref = {"scenarios": [_row("a"), _row("b"), _row("c")]}
-    _, ok = ec.compare([_row("a", lost=2), _row("b", lost=0)], ref)
+    _, ok = ec.compare([_row("a", lost=2), _row("b", lost=0), _row("c", boxes=29)], ref)
     assert ok
-    for bad in (_row("a", lost=3), _row("a", partial=1), _row("a", boxes=29), _row("zz")):
+    bads = (_row("a", lost=3), _row("a", partial=1), _row("a", boxes=28), _row("a", entered=31),
+            _row("zz"))  # fmt: skip
+    for bad in bads:
         text, ok = ec.compare([bad], ref)
         assert not ok and text.splitlines()[1].rstrip().endswith("x")
 
@@ -70,3 +73,20 @@ def test_machine_picks_its_policy_traces_and_plant_and_refuses_another_layout(tm
     mine.write_text(text.replace('name = "tray"', 'name = "mine"'))
     assert ec.main(["--machine", str(mine)]) == 2
     assert "no policy is shipped for machine 'mine': give --policy" in capsys.readouterr().err
+
+
+def test_the_plant_is_told_the_policys_frame(tmp_path):
+    """The plant's flags give the observation the policy was trained on: the shipped
+    policy's frames end with the slot balance, the vision ablation's plant counts by
+    vision (a plant without them is refused by the controller)."""
+    creds = local.make_credentials(tmp_path)
+    for name, source, balance in (("ppo_default", "counter", True),
+                                  ("ppo_vision", "vision", False)):  # fmt: skip
+        policy = local.shipped_policy().with_name(f"{name}.msgpack")
+        args = ec.parser().parse_args(["--policy", str(policy)])
+        ec.resolve(args)
+        argv = ec.plant_argv(args, "opc.tcp://127.0.0.1:9", creds, tmp_path)
+        assert argv[argv.index("--inflow-source") + 1] == source
+        assert ("--obs-imbalance" in argv) is balance
+        assert [argv[argv.index(f) + 1] for f in ("--gamma", "--delta", "--history")] == [
+            "1.0", "8.0", "30"]  # fmt: skip

@@ -127,15 +127,23 @@ def test_trace_names_and_heads(tmp_path):
     assert np.array_equal(head.lanes, full.lanes[:n])
 
 
-def test_feature_response_sets_one_feature():
+def test_feature_response_sets_one_feature(tmp_path):
+    """The shipped policy's frame: ten features and the slot balance (11)."""
     policy = load_policy(str(ec.shipped_policy_path()))
     params = env.make_params(**policy.env_overrides)
+    nf = params.cfg.n_features
+    assert nf == 11 and plots.feature_labels(params)[-1] == plots.BALANCE
     rng = np.random.default_rng(0)
     obs = rng.uniform(-0.5, 0.5, (2, policy.actor_dim)).astype(np.float32)
-    obs[:, 2::10] = 0.0  # lane 0's inflow in every frame: on the sweep's grid (0 is point 20)
+    obs[:, 2::nf] = 0.0  # lane 0's inflow in every frame: on the sweep's grid (0 is point 20)
+    obs[:, 10::nf] = 4.5  # the balance in boxes: the steady line's, the sweep's point 20
     resp = plots.feature_response(policy, obs, params, points=41)
-    assert resp.newest.shape == resp.every.shape == (2, 10, 41)
+    assert resp.newest.shape == resp.every.shape == (2, nf, 41)
     assert resp.values[2, 20] == 0.0 and np.allclose(resp.values[8], np.linspace(0, 1, 41))
+    assert resp.values[10, 20] == 4.5 and np.allclose(resp.recorded[:, 10], 4.5)
+    assert np.allclose(resp.newest[:, 10, 20], resp.chosen, atol=1e-6)
+    # the prior feeds back on the balance: more free slots than products, a slower belt
+    assert np.all(np.diff(resp.prior[:, 10], axis=-1) < 0)
     # setting a feature to the value it holds gives back the command the policy chose
     assert np.allclose(resp.newest[:, 2, 20], resp.chosen, atol=1e-6)
     assert np.allclose(resp.every[:, 2, 20], resp.chosen, atol=1e-6)
@@ -149,12 +157,14 @@ def test_feature_response_sets_one_feature():
     if frames > 1:  # one frame of five moves a fifth (0.03 m/s here, 0.16 for the newest alone)
         assert np.ptp(resp.prior[:, 2]) < 0.05
     assert np.all(np.ptp(resp.prior[:, [0, 1, 4, 5, 6, 7, 8, 9]], axis=-1) == 0)
-    assert np.allclose(resp.recorded[:, 2], 0.0) and np.allclose(resp.recorded[:, 5], obs[:, 295])
+    assert np.allclose(resp.recorded[:, 2], 0.0) and np.allclose(resp.recorded[:, 5], obs[:, 324])
+    out = plots.response_plot(resp, [10, 20], tmp_path / "response.png")
+    assert out.stat().st_size > 10_000
 
 
 def test_feature_response_refuses_a_frame_it_does_not_sweep():
     from packline import env as packline_env
 
-    p = packline_env.make_params(obs_imbalance=True)
-    with pytest.raises(ValueError, match="this line's frame has 11"):
+    p = packline_env.make_params(machine="wide")
+    with pytest.raises(ValueError, match="frame of 10 features; this line's frame has 11"):
         plots.feature_response(None, np.zeros((1, 330), np.float32), p)

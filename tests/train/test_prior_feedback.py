@@ -1,15 +1,19 @@
-"""The opt-in slot balance and the prior that feeds back on it, as the trainer carries
-them: late options (every earlier file and config unchanged), refused where they cannot
+"""The slot balance and the prior that feeds back on it (the default recipe's since
+2026-12-25), as the trainer carries them: late options (every earlier file reads back
+unchanged), refused where they cannot
 work, recorded in the policy file and acted on by ``Policy.act`` as the rollout does, and
 by the numpy runtime and the ONNX export as ``Policy.act`` does."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import packline
 from packline import env
 from packline.deploy.runtime import PolicyRuntime
 from train import networks, ppo, rollout
@@ -20,23 +24,32 @@ from train.policy import load_policy, save_policy
 FEEDBACK = dict(obs_imbalance=True, prior_kp=0.005, prior_ref=56.0)
 
 
-def test_the_options_are_late_and_the_defaults_unchanged():
+def test_the_options_are_late_and_on_by_default():
+    """The default recipe (2026-12-25) has the feedback prior; a config without it (every
+    file written before) leaves the options out, so such a file reads back as trained."""
     ref = PPOConfig()
+    assert (ref.obs_imbalance, ref.prior_kp, ref.prior_ref) == (True, 0.005, 56.0)
+    assert ref.env_kwargs["obs_imbalance"] is True and ref.env_overrides["obs_imbalance"] is True
+    assert {"obs_imbalance", "prior_kp"} <= set(ref.to_dict())
+    assert "prior_ref" not in ref.to_dict()  # at its first default, 56
+    off = ref.replace(obs_imbalance=False, prior_kp=0.0)
     for key in ("obs_imbalance", "prior_kp", "prior_ref"):
-        assert key not in ref.to_dict()
-    assert "obs_imbalance" not in ref.env_kwargs and "obs_imbalance" not in ref.env_overrides
-    fb = ref.replace(**FEEDBACK)
-    assert fb.env_kwargs["obs_imbalance"] is True and fb.env_overrides["obs_imbalance"] is True
-    assert PPOConfig.from_dict(fb.to_dict()) == fb
+        assert key not in off.to_dict()
+    assert "obs_imbalance" not in off.env_kwargs and "obs_imbalance" not in off.env_overrides
+    assert PPOConfig.from_dict(off.to_dict()) == off
     assert PPOConfig.from_dict(ref.to_dict()) == ref
+    vision = load_policy(str(Path(packline.__file__).parent / "data/policies/ppo_vision.msgpack"))
+    assert (vision.config.obs_imbalance, vision.config.prior_kp) == (False, 0.0)
 
 
 @pytest.mark.parametrize(
-    "bad", [dict(prior_kp=0.005), dict(prior_kp=0.005, obs_imbalance=True, ff_prior=False)]
+    "bad", [dict(obs_imbalance=False), dict(prior_kp=0.01, obs_imbalance=False)]
 )
-def test_a_feedback_prior_without_the_balance_or_a_prior_is_refused(bad):
-    with pytest.raises(ValueError, match="prior_kp"):
+def test_a_feedback_prior_without_the_balance_is_refused(bad):
+    with pytest.raises(ValueError, match="prior_kp=0.0.* needs obs_imbalance.*--prior-kp 0"):
         PPOConfig(**bad)
+    PPOConfig(**{**bad, "prior_kp": 0.0})  # the prior without its feedback
+    PPOConfig(**bad, ff_prior=False)  # no prior: prior_kp, like prior_frames, acts on none
 
 
 def _untrained(tmp_path, **changes):
@@ -64,7 +77,7 @@ def test_the_policy_acts_around_the_feedback_prior_as_the_rollout(tmp_path):
     dv = (np.asarray(plain) - np.asarray(prior)) * float(p.v_max - p.v_min) / 2
     assert dv == pytest.approx(slow, abs=1e-6)  # unclipped here: the speeds stay in range
     mean = policy.act(obs, p) - prior  # the actor's own part: the same with either prior
-    without = load_policy(_untrained(tmp_path, obs_imbalance=True)[3])
+    without = load_policy(_untrained(tmp_path, obs_imbalance=True, prior_kp=0.0)[3])
     assert np.asarray(mean) == pytest.approx(np.asarray(without.act(obs, p) - plain), abs=1e-6)
 
 

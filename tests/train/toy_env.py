@@ -59,15 +59,16 @@ def make_params(
     surge_lo=0.0,
     surge_hi=0.0,
     startup_prob=0.0,
+    obs_imbalance=False,
 ):
     """Env params; `episode_s` is the episode length in steps.
 
-    The reward weights, inflow window, scenario options and tick of the packaging line
-    are accepted (the trainer passes them) and ignored: the toy task has its own
-    tracking reward.
+    The reward weights, inflow window, scenario options, tick and slot-balance feature
+    of the packaging line are accepted (the trainer passes them) and ignored: the toy
+    task has its own observation and tracking reward.
     """
     del mu_prod, mu_box, mu_partial, zeta, inflow_window_s, event_prob, dt, inflow_source
-    del stop_prob, stop_max_s, both_stop_prob, surge_lo, surge_hi, startup_prob
+    del stop_prob, stop_max_s, both_stop_prob, surge_lo, surge_hi, startup_prob, obs_imbalance
     return ToyParams(
         gamma_s=jnp.float32(gamma_s),
         delta_s=jnp.float32(delta_s),

@@ -64,7 +64,7 @@ def test_the_controller_loads_no_jax_flax_train_or_eval():
     )
     out = subprocess.run([sys.executable, "-c", code, str(local.shipped_policy())],
                          capture_output=True, text=True, check=True)  # fmt: skip
-    assert out.stdout.split() == ["300", "[]"]
+    assert out.stdout.split() == ["330", "[]"]  # 30 frames of 11: the slot balance
 
 
 def test_a_user_without_a_password_is_refused_before_connecting(tmp_path):

@@ -24,6 +24,7 @@ from packline.deploy import address_space as asp
 from packline.deploy import live, local
 from packline.deploy import security as sec
 from packline.deploy.plant import ClockOptions, Line, MachineOptions, Plant
+from packline.deploy.runtime import PolicyRuntime
 from packline.deploy.safety import Answer, Reason, Source
 from packline.deploy.server import HEARTBEAT_S, Security
 
@@ -48,7 +49,8 @@ def creds(folder):
 @pytest.fixture(scope="module")
 def line(traces):
     longest = max(int((traces[120].lanes == ln).sum()) for ln in (0, 1))
-    line = Line(MachineOptions(), ts.trace_capacity(longest))
+    options = MachineOptions.for_policy(PolicyRuntime.load(local.shipped_policy()).training)
+    line = Line(options, ts.trace_capacity(longest))
     line.load(traces[120])
     line.compile()
     return line

@@ -107,10 +107,10 @@ def test_runtime_loads_and_acts_without_jax():
 import sys
 import numpy as np
 from packline.deploy.runtime import PolicyRuntime, PriorConstants
-prior = PriorConstants(v_min=0.0, v_max=0.3, inflow_hi=200.0, box_pitch=0.4,
-                       slots_per_layer=6, history=30)
 for path in {[str(p) for p in POLICIES.values()]!r}:
     policy = PolicyRuntime.load(path)
+    prior = PriorConstants(v_min=0.0, v_max=0.3, inflow_hi=200.0, box_pitch=0.4,
+                           slots_per_layer=6, history=30, slot_balance=policy.obs_imbalance)
     a = policy.act(np.zeros(policy.obs_dim, np.float32), prior)
     assert -1.0 <= a <= 1.0, a
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in {HEAVY!r})
@@ -175,7 +175,9 @@ def test_metadata_matches_load_policy(name):
     from train.policy import load_policy
 
     policy, runtime = load_policy(str(POLICIES[name])), PolicyRuntime.load(POLICIES[name])
-    assert runtime.obs_dim == policy.obs_dim == 300
+    # The shipped policy's frames end with the slot balance (11 features), vision's do not.
+    assert runtime.obs_dim == policy.obs_dim == (330 if name == "default" else 300)
+    assert runtime.obs_imbalance is (name == "default")
     assert runtime.ff_prior is policy.ff_prior is True
     assert runtime.training == {**policy.env_overrides, "control_s": 1.0}
     assert runtime.training["inflow_source"] == ("vision" if name == "vision" else "counter")
@@ -257,13 +259,13 @@ def test_refuses_wrong_array_shapes_and_trees(tmp_path):
     assert "array params/actor/Dense_1/kernel has shape (64, 63) float32, expected (64, 64)" in msg
     assert "shape.msgpack" in msg
     payload = _payload(POLICIES["default"])
-    payload["norm"]["mean"] = np.zeros((495,), np.float32)
+    payload["norm"]["mean"] = np.zeros((525,), np.float32)
     msg = _refusal(_write(tmp_path, payload, "norm.msgpack"))
-    assert "array norm/mean has shape (495,) float32, expected (496,) float32" in msg
+    assert "array norm/mean has shape (525,) float32, expected (526,) float32" in msg
     payload = _payload(POLICIES["default"])
     del payload["params"]["params"]["actor"]["Dense_2"]
     msg = _refusal(_write(tmp_path, payload, "tree.msgpack"))
-    assert "parameter tree does not match the network (64, 64) for obs_dim 496" in msg
+    assert "parameter tree does not match the network (64, 64) for obs_dim 526" in msg
 
 
 def test_refuses_actor_state_and_unknown_options(tmp_path):
@@ -283,13 +285,13 @@ def test_refuses_actor_state_and_unknown_options(tmp_path):
 
 def test_refuses_bad_observations_and_a_missing_prior():
     policy = PolicyRuntime.load(POLICIES["default"])
-    prior = PriorConstants(0.0, 0.3, 200.0, 0.4, 6, 30)
-    obs = np.zeros(300, np.float32)
-    with pytest.raises(ValueError, match=r"expects observations of 300, got \(299,\)"):
+    prior = PriorConstants(0.0, 0.3, 200.0, 0.4, 6, 30, slot_balance=True)
+    obs = np.zeros(330, np.float32)
+    with pytest.raises(ValueError, match=r"expects observations of 330, got \(329,\)"):
         policy.act(obs[:-1], prior)
-    with pytest.raises(ValueError, match=r"expects observations of 300, got \(1, 300\)"):
+    with pytest.raises(ValueError, match=r"expects observations of 330, got \(1, 330\)"):
         policy.act(obs[None], prior)
-    with pytest.raises(ValueError, match=r"expects observations of 300, got \(300,\)"):
+    with pytest.raises(ValueError, match=r"expects observations of 330, got \(330,\)"):
         policy.act_batch(obs, prior)
     bad = obs.copy()
     bad[7] = np.nan
@@ -300,10 +302,12 @@ def test_refuses_bad_observations_and_a_missing_prior():
         policy.act(bad, prior)
     with pytest.raises(ValueError, match="needs the machine's PriorConstants"):
         policy.act(obs)
-    with pytest.raises(ValueError, match="prior constants are for 20 frames of 10"):
+    with pytest.raises(ValueError, match="prior constants are for 20 frames of 11"):
         policy.act(obs, dataclasses.replace(prior, history=20))
+    with pytest.raises(ValueError, match="prior constants are of frames without the slot"):
+        policy.act(obs, PriorConstants(0.0, 0.3, 200.0, 0.4, 6, 33))  # 33 frames of 10
     with pytest.raises(ValueError, match="not an array of numbers"):
-        policy.act(["x"] * 300, prior)
+        policy.act(["x"] * 330, prior)
 
 
 def _spec(**overrides) -> dict:
@@ -313,31 +317,36 @@ def _spec(**overrides) -> dict:
 def test_check_spec_accepts_the_training_machine():
     for path in POLICIES.values():
         policy = PolicyRuntime.load(path)
-        policy.check_spec(
-            json.loads(json.dumps(_spec(inflow_source=policy.training["inflow_source"])))
-        )
+        spec = _spec(inflow_source=policy.training["inflow_source"],
+                     obs_imbalance=policy.obs_imbalance)  # fmt: skip
+        policy.check_spec(json.loads(json.dumps(spec)))
 
 
 def test_check_spec_names_each_mismatch():
     policy = PolicyRuntime.load(POLICIES["default"])
     with pytest.raises(ValueError) as info:
-        policy.check_spec(_spec(history=20))
+        policy.check_spec(_spec(history=20, obs_imbalance=True))
     msg = str(info.value)
     assert "ppo_default.msgpack" in msg
-    assert "history: plant 20, policy 30" in msg and "obs_dim: plant 200, policy 300" in msg
+    assert "history: plant 20, policy 30" in msg and "obs_dim: plant 220, policy 330" in msg
     assert "prior.history: plant 20, policy 30" in msg
     with pytest.raises(ValueError, match="delta_s: plant 4.0, policy 8.0"):
-        policy.check_spec(_spec(delta_s=4.0))
+        policy.check_spec(_spec(delta_s=4.0, obs_imbalance=True))
     with pytest.raises(ValueError, match="inflow_source: plant 'vision', policy 'counter'"):
-        policy.check_spec(_spec(inflow_source="vision"))
+        policy.check_spec(_spec(inflow_source="vision", obs_imbalance=True))
     with pytest.raises(ValueError, match="obs_matching: plant False, policy True"):
-        policy.check_spec(_spec(obs_matching=False))
-    spec = _spec()
+        policy.check_spec(_spec(obs_matching=False, obs_imbalance=True))
+    with pytest.raises(ValueError) as info:  # a plant without the balance: named
+        policy.check_spec(_spec())
+    msg = str(info.value)
+    assert "obs_imbalance: missing from the plant's spec (policy: True)" in msg
+    assert "prior.slot_balance: plant False, policy True" in msg
+    spec = _spec(obs_imbalance=True)
     spec["feature_names"] = spec["feature_names"][::-1]
     del spec["control_s"]
     with pytest.raises(ValueError) as info:
         policy.check_spec(spec)
-    assert "feature_names: plant ['product2_present'" in str(info.value)
+    assert "feature_names: plant ['slot_balance', 'product2_present'" in str(info.value)
     assert "control_s: missing from the plant's spec (policy: 1.0)" in str(info.value)
 
 
@@ -433,16 +442,16 @@ def test_a_policy_refuses_another_layouts_plant_prior_and_spec():
     assert "n_lanes 2 vs 1" in msg and "n_layers 2 vs 1" in msg
     with pytest.raises(ValueError, match=r"n_layers 3 vs 2; slots_per_layer 4 vs 6"):
         tall.check_layout(load_machine("reference").record())
-    prior_tall = prior_constants(env.make_params(machine="tall"))
-    obs = np.zeros(300, np.float32)
+    prior_tall = prior_constants(env.make_params(machine="tall", obs_imbalance=True))
+    obs = np.zeros(330, np.float32)
     with pytest.raises(ValueError, match=r"line of 2 lane\(s\) and 3 layer\(s\).*'reference'"):
         ref.act(obs, prior_tall)  # the same length of observation, another box
-    with pytest.raises(ValueError, match="prior constants are for 30 frames of 9"):
-        ref.act(obs, prior_constants(env.make_params(machine="tray")))
+    with pytest.raises(ValueError, match="prior constants are for 30 frames of 10"):
+        ref.act(obs, prior_constants(env.make_params(machine="tray", obs_imbalance=True)))
     with pytest.raises(ValueError) as info:
-        ref.check_spec(observation_spec(env.make_params(machine="tray")))
+        ref.check_spec(observation_spec(env.make_params(machine="tray", obs_imbalance=True)))
     msg = str(info.value)
-    assert "obs_dim: plant 270, policy 300" in msg and "prior.n_lanes: plant 1, policy 2" in msg
+    assert "obs_dim: plant 300, policy 330" in msg and "prior.n_lanes: plant 1, policy 2" in msg
     assert "delta_s: plant 3.0, policy 8.0" in msg
     assert "feature_names: plant ['box_belt_speed', 'box_belt_speed_prev', 'inflow_lane0', " in msg
     assert rt.feature_names(3)[2:5] == ("inflow_lane0", "inflow_lane1", "inflow_lane2")

@@ -60,9 +60,10 @@ def test_spec_follows_the_machine():
 
 
 def _decode(obs: np.ndarray, spec: dict) -> np.ndarray:
-    """The features in their units: [..., H * 10] -> [..., H, 10]."""
+    """The features in their units: [..., H * F] -> [..., H, F] (F = len(spec["lo"]):
+    10 on the reference, 11 with the slot balance)."""
     lo, hi = np.array(spec["lo"]), np.array(spec["hi"])
-    frames = obs.reshape(*obs.shape[:-1], -1, N_FEATURES).astype(np.float64)
+    frames = obs.reshape(*obs.shape[:-1], -1, len(lo)).astype(np.float64)
     return lo + (frames + 1.0) * 0.5 * (hi - lo)
 
 
@@ -78,9 +79,9 @@ def test_the_bounds_decode_a_closed_loop_run():
     per_window = x[:, 2:4] * spec["inflow_window_s"] / 60.0  # products counted in the window
     np.testing.assert_allclose(per_window, np.round(per_window), atol=1e-3)
     assert 15 < per_window.mean() < 30  # about 127 per min and lane
-    flags = x[:, 7:]
+    flags = x[:, 7:10]  # (the slot balance, where the frame has it, comes after them)
     assert set(np.unique(flags)) <= {0.0, 1.0} and flags.max() == 1.0  # (all 1 on this trace)
-    raw = roll.obs.reshape(len(roll.obs), -1, N_FEATURES)[:, -1]
+    raw = roll.obs.reshape(len(roll.obs), spec["history"], -1)[:, -1]
     assert np.all(raw[:, 4:7][flags == 0.0] == spec["missing_value"])
     present = x[:, 4:7][flags == 1.0]
     assert present.min() >= 0.0 and present.max() <= max(spec["hi"][4:7]) + 1e-6
