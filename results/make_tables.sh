@@ -7,15 +7,7 @@ cd "$(dirname "$0")/.."
 RL=${1:-packline/data/policies/ppo_default.msgpack}
 VISION=${2:-packline/data/policies/ppo_vision.msgpack}
 OUT=results
-run() {  # name, then eval.run arguments
-    local name=$1; shift
-    python -m eval.run --no-progress "$@" --json "$OUT/$name.json" | tee "$OUT/$name.txt"
-}
-phases() {  # name, then eval.sweeps arguments
-    local name=$1; shift
-    python -m eval.sweeps --no-progress "$@" --set warmup_s=60,61,62,63,65 --json "$OUT/$name.json" \
-        | tee "$OUT/$name.txt"
-}
+source results/table_helpers.sh  # run NAME ARGS..., phases NAME ARGS...
 run validation_constant --controller constant
 run validation_baseline --controller baseline
 run validation_baseline_delta8 --controller baseline --delta 8

@@ -11,15 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RL=packline/data/policies/ppo_default.msgpack
 OUT=results
-run() {  # name, then eval.run arguments
-    local name=$1; shift
-    python -m eval.run --no-progress "$@" --json "$OUT/$name.json" | tee "$OUT/$name.txt"
-}
-phases() {  # name, then eval.sweeps arguments
-    local name=$1; shift
-    python -m eval.sweeps --no-progress "$@" --set warmup_s=60,61,62,63,65 --json "$OUT/$name.json" \
-        | tee "$OUT/$name.txt"
-}
+source results/table_helpers.sh  # run NAME ARGS..., phases NAME ARGS...
 run validation_rl --controller "rl:$RL" --plot "$OUT/plots"
 phases phases_rl --controller "rl:$RL"
 phases phases_rl_warmup_seed1 --controller "rl:$RL" --seed 1
