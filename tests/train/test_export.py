@@ -34,7 +34,8 @@ def test_onnx_matches_policy_act_on_a_validation_trace(tmp_path, name):
     out = export_onnx(POLICIES[name], tmp_path / "policy.onnx", roll.prior)
     session = _session(out)
     (inp,), (outp,) = session.get_inputs(), session.get_outputs()
-    assert (inp.name, inp.type, inp.shape[1]) == ("obs", "tensor(float)", 300)
+    width = 330 if name == "default" else 300  # the shipped policy's frames hold the balance
+    assert (inp.name, inp.type, inp.shape[1]) == ("obs", "tensor(float)", width)
     assert isinstance(inp.shape[0], str) and outp.shape == [inp.shape[0]]  # dynamic batch
     batch = session.run(None, {"obs": roll.obs})[0]
     assert batch.shape == (len(roll.obs),) and batch.dtype == np.float32
@@ -68,7 +69,7 @@ def test_the_prior_constants_are_initialisers(tmp_path):
     assert json.loads(props["training"]) == policy.training
     faster = dataclasses.replace(prior, v_max=0.4)
     other = _session(export_onnx(POLICIES["default"], tmp_path / "fast.onnx", faster))
-    obs = np.zeros((1, 300), np.float32)  # inflow features 0: 100 per min and lane
+    obs = np.zeros((1, policy.obs_dim), np.float32)  # inflow features 0: 100 per min and lane
     assert other.run(None, {"obs": obs})[0][0] == pytest.approx(
         policy.act(obs[0], faster), abs=1e-6
     )
@@ -133,5 +134,5 @@ def test_a_machines_policy_exports_at_its_width_and_records_its_machine(tmp_path
     assert np.ptp(want) > 0.3
     assert np.max(np.abs(session.run(None, {"obs": obs})[0] - want)) <= 1e-5
     reference = default_prior(PolicyRuntime.load(POLICIES["default"]))
-    with pytest.raises(ValueError, match="prior constants are for 30 frames of 10"):
+    with pytest.raises(ValueError, match="prior constants are for 30 frames of 11"):
         export_onnx(path, tmp_path / "x.onnx", reference)

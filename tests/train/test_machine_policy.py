@@ -51,7 +51,7 @@ def test_a_policy_records_its_machine_and_is_refused_on_another(tmp_path):
     record = policy.machine
     assert record["name"] == "tray" and record["layout"]["n_lanes"] == 1
     assert len(record["sha256"]) == 64
-    assert actor == 2 * (8 + 1)  # history 2, one lane
+    assert actor == 2 * (8 + 1 + 1)  # history 2, one lane, the slot balance (the default)
     check_machine(record, "tray")
     with pytest.raises(ValueError) as err:
         check_machine(record, "reference")

@@ -34,6 +34,8 @@ TINY = PPOConfig(
     log_every=1,
     seed=3,
     ff_prior=False,  # the toy task has no feed-forward
+    obs_imbalance=False,  # nor the line's slot balance, nor a feedback on it
+    prior_kp=0.0,
 )
 WALL = ("wall_s", "steps_per_s")
 
@@ -360,7 +362,8 @@ def test_ff_prior_policy_acts_around_the_feed_forward(tmp_path):
     assert pol.ff_prior
     obs = jax.random.uniform(jax.random.PRNGKey(2), (5, d), minval=-1.0, maxval=1.0)
     mean = ppo.make_network(cfg, d).apply(params, normalize(norm, obs, cfg.obs_clip))[0][:, 0]
-    want = np.clip(np.asarray(mean + penv.feed_forward_action(obs, p, 3)), -1.0, 1.0)
+    prior = penv.feed_forward_action(obs, p, 3, cfg.prior_kp, cfg.prior_ref)  # the default's
+    want = np.clip(np.asarray(mean + prior), -1.0, 1.0)
     np.testing.assert_allclose(pol.act(obs, p), want, rtol=1e-5, atol=1e-6)
     assert np.abs(np.asarray(mean)).max() > 0  # the prior is added to a real output
     with pytest.raises(ValueError, match="env params"):
