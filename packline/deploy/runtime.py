@@ -728,6 +728,9 @@ class PolicyRuntime:
             except ValueError as e:
                 problems.append(f"prior: {e}")
         if problems:
+            if bool(spec.get("obs_imbalance", False)) != self.obs_imbalance:  # say how
+                side = "with" if self.obs_imbalance else "without"
+                problems.append(f"(serve this policy from a plant {side} --obs-imbalance)")
             raise ValueError(
                 f"the plant's observation does not match policy {self.path!r}: "
                 + "; ".join(problems)

@@ -341,6 +341,7 @@ def test_check_spec_names_each_mismatch():
     msg = str(info.value)
     assert "obs_imbalance: missing from the plant's spec (policy: True)" in msg
     assert "prior.slot_balance: plant False, policy True" in msg
+    assert msg.endswith("(serve this policy from a plant with --obs-imbalance)")
     spec = _spec(obs_imbalance=True)
     spec["feature_names"] = spec["feature_names"][::-1]
     del spec["control_s"]
