@@ -43,4 +43,4 @@ python results/make_fronts.py
 python results/make_fronts.py --controller mpc counterff:fb counterff rl --warmups 60 --tag w60
 python -m eval.commission --policy "$RL" --suite validation --against "$OUT/validation_rl.json" \
     | tee "$OUT/commission_validation.txt"
-python tests/data/make_golden.py
+python tests/data/make_golden.py --metrics  # the policy's replays; the env state's bits stay
